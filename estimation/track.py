@@ -1,0 +1,158 @@
+"""Face track: the seam between ``estimation`` and ``render``.
+
+A face track is what the renderer needs to animate a face model for one stimulus:
+per-frame face principal components, per-frame 6-DOF head poses, the frame rate, and
+the face PCA model (mean + basis over the *speaker's* marker layout) the components
+refer to.  It is stored as an ``.npz`` file (no pickled objects); see
+``docs/formats.md``.
+
+Conventions (those of ``../shared/data/grid_s1``):
+
+* markers: (M, 3) mm in the head frame, +x subject's right, +y up, +z toward camera;
+* head pose: rx, ry, rz (deg, ``Rotation.from_euler('xyz', ...)``), tx, ty, tz (mm),
+  relative to the reference pose; rotation centre is the head-frame origin.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from render.errors import AvstimError
+
+TRACK_FORMAT = "avstim-track/1"
+HEAD_POSE_NAMES = ("rx_deg", "ry_deg", "rz_deg", "tx_mm", "ty_mm", "tz_mm")
+
+
+@dataclass
+class FaceTrack:
+    """Per-frame face components + head poses.
+
+    Attributes
+    ----------
+    fps : float
+        Frame rate; frame ``i`` shows time ``i / fps``.
+    face_pcs : (T, K) float
+        Face principal components per frame.
+    head_pose : (T, 6) float
+        rx, ry, rz (deg), tx, ty, tz (mm) per frame.
+    pca_mean : (M, 3) float
+        Mean marker positions (mm) of the PCA model.
+    pca_basis : (K, M, 3) float
+        PCA basis: markers = pca_mean + sum_k face_pcs[:, k] * pca_basis[k].
+    marker_names : (M,) str
+    source : str
+        Free-text provenance (method names, input file).
+    """
+
+    fps: float
+    face_pcs: np.ndarray
+    head_pose: np.ndarray
+    pca_mean: np.ndarray
+    pca_basis: np.ndarray
+    marker_names: tuple[str, ...]
+    source: str = ""
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.face_pcs = np.asarray(self.face_pcs, dtype=np.float64)
+        self.head_pose = np.asarray(self.head_pose, dtype=np.float64)
+        self.pca_mean = np.asarray(self.pca_mean, dtype=np.float64)
+        self.pca_basis = np.asarray(self.pca_basis, dtype=np.float64)
+        self.marker_names = tuple(str(n) for n in self.marker_names)
+        self.validate()
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.face_pcs.shape[0])
+
+    @property
+    def duration_s(self) -> float:
+        return self.n_frames / self.fps
+
+    def validate(self, where: str = "face track") -> None:
+        """Check shapes and finiteness; raise :class:`AvstimError` naming the field."""
+        if not (np.isfinite(self.fps) and self.fps > 0):
+            raise AvstimError(f"{where}: field 'fps' is {self.fps!r}; it must be a positive number")
+        if self.face_pcs.ndim != 2 or self.face_pcs.shape[0] < 1:
+            raise AvstimError(f"{where}: field 'face_pcs' has shape {self.face_pcs.shape}; expected (T, K) with T >= 1")
+        T, K = self.face_pcs.shape
+        if self.head_pose.shape != (T, 6):
+            raise AvstimError(f"{where}: field 'head_pose' has shape {self.head_pose.shape}; expected ({T}, 6) to match face_pcs")
+        if self.pca_mean.ndim != 2 or self.pca_mean.shape[1] != 3:
+            raise AvstimError(f"{where}: field 'pca_mean' has shape {self.pca_mean.shape}; expected (M, 3)")
+        M = self.pca_mean.shape[0]
+        if self.pca_basis.shape != (K, M, 3):
+            raise AvstimError(f"{where}: field 'pca_basis' has shape {self.pca_basis.shape}; expected ({K}, {M}, 3)")
+        if len(self.marker_names) != M:
+            raise AvstimError(f"{where}: field 'marker_names' has {len(self.marker_names)} names; expected {M}")
+        for name in ("face_pcs", "head_pose", "pca_mean", "pca_basis"):
+            a = getattr(self, name)
+            bad = ~np.isfinite(a)
+            if bad.any():
+                rows = np.unique(np.nonzero(bad)[0])
+                raise AvstimError(
+                    f"{where}: field '{name}' holds NaN/inf (first bad row {rows[0]}, {len(rows)} rows); "
+                    "interpolate or drop those frames before rendering")
+
+    def markers(self) -> np.ndarray:
+        """Marker positions (T, M, 3) mm reconstructed from the components."""
+        return self.pca_mean[None] + np.einsum("tk,kmc->tmc", self.face_pcs, self.pca_basis)
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write atomically (temp file + rename) to ``path`` (.npz)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=path.parent)
+        os.close(fd)
+        try:
+            np.savez(
+                tmp,
+                format=np.array(TRACK_FORMAT),
+                fps=np.float64(self.fps),
+                face_pcs=self.face_pcs,
+                head_pose=self.head_pose,
+                head_pose_names=np.array(HEAD_POSE_NAMES),
+                pca_mean=self.pca_mean,
+                pca_basis=self.pca_basis,
+                marker_names=np.array(self.marker_names),
+                source=np.array(self.source),
+            )
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "FaceTrack":
+        """Read a track file; bad content raises :class:`AvstimError` naming file and field."""
+        path = Path(path)
+        if not path.is_file():
+            raise AvstimError(f"{path}: track file not found; pass an existing .npz made by 'avstim estimate run'")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+        except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user error
+            raise AvstimError(f"{path}: not a readable .npz track file ({exc.__class__.__name__}); "
+                              "make one with 'avstim estimate run'") from None
+        required = ("fps", "face_pcs", "head_pose", "pca_mean", "pca_basis", "marker_names")
+        for key in required:
+            if key not in data:
+                raise AvstimError(f"{path}: track is missing field '{key}'; make it with 'avstim estimate run'")
+        try:
+            return cls(
+                fps=float(data["fps"]),
+                face_pcs=data["face_pcs"],
+                head_pose=data["head_pose"],
+                pca_mean=data["pca_mean"],
+                pca_basis=data["pca_basis"],
+                marker_names=tuple(data["marker_names"].tolist()),
+                source=str(data.get("source", "")),
+            )
+        except AvstimError as exc:
+            raise AvstimError(str(exc).replace("face track:", f"{path}:", 1)) from None
