@@ -1,0 +1,224 @@
+"""``avstim`` command line: demo, doctor, estimate, scans, render, farm, verify.
+
+User errors (:class:`AvstimError`) print one line ``avstim: error: ...`` and exit 2;
+``verify`` exits 1 when a check fails.  Progress goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+
+from render.errors import AvstimError
+
+log = logging.getLogger("avstim")
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--size {text!r}: expected WxH, e.g. 320x240") from None
+    return w, h
+
+
+# ---------------------------------------------------------------------------- demo
+def cmd_demo(args) -> int:
+    from scans import assets
+    from render.stimulus import render_stimulus
+
+    audio = Path(args.audio) if args.audio else assets.arctic_audio()
+    w, h = args.size
+    out = Path(args.out)
+    sidecar = render_stimulus(audio, out, stem="demo", scene=args.scene, width=w, height=h, spp=args.spp,
+                              fps=args.fps, preset="playback", exr=True, progress=not args.quiet)
+    _report_verify(out / "demo.mp4", sidecar)
+    print(f"wrote {out / 'demo.mp4'} ({sidecar['frame_count']} frames, {sidecar['variant']}, "
+          f"{sidecar['seconds']['total']:.1f} s) and {out / 'demo.json'}")
+    return 0
+
+
+def _report_verify(path: Path, sidecar: dict) -> None:
+    from render.video import verify
+
+    problems, _ = verify(path, audio_samples=sidecar["audio_samples"], sample_rate=sidecar["audio_sample_rate"],
+                         fps=sidecar["fps"])
+    if problems:
+        raise AvstimError(f"{path}: the written stimulus fails verification: {problems[0]}")
+
+
+# ---------------------------------------------------------------------------- render
+def cmd_render(args) -> int:
+    from render.stimulus import render_stimulus
+
+    w, h = args.size if args.size else (None, None)
+    out = Path(args.out)
+    stem = args.stem or Path(args.audio).stem
+    sidecar = render_stimulus(args.audio, out, stem=stem, track=args.track, face=args.face, scene=args.scene,
+                              width=w, height=h, spp=args.spp, fps=args.fps, preset=args.preset,
+                              exr=not args.no_exr, progress=not args.quiet)
+    _report_verify(out / f"{stem}.mp4", sidecar)
+    print(f"wrote {out / (stem + '.mp4')} ({sidecar['frame_count']} frames)")
+    return 0
+
+
+# ---------------------------------------------------------------------------- verify
+def cmd_verify(args) -> int:
+    from render.video import verify
+
+    path = Path(args.video)
+    if not path.is_file():
+        raise AvstimError(f"{path}: file not found; pass a stimulus video made by 'avstim render' or 'avstim demo'")
+    sidecar_path = Path(args.sidecar) if args.sidecar else path.with_suffix(".json")
+    expect = {}
+    if sidecar_path.is_file():
+        try:
+            sc = json.loads(sidecar_path.read_text())
+            expect = {"audio_samples": sc["audio_samples"], "sample_rate": sc["audio_sample_rate"], "fps": sc["fps"]}
+        except (ValueError, KeyError) as exc:
+            raise AvstimError(f"{sidecar_path}: not a stimulus sidecar ({exc}); pass --sidecar or remove it") from None
+    elif args.audio:
+        from estimation.audio import load_audio
+
+        audio, sr = load_audio(args.audio)
+        expect = {"audio_samples": len(audio), "sample_rate": sr}
+    problems, facts = verify(path, **expect)
+    if args.json:
+        print(json.dumps({"file": str(path), "ok": not problems, "problems": problems, "facts": facts}, indent=1))
+    if problems:
+        for p in problems:
+            print(f"FAIL {path}: {p}", file=sys.stderr)
+        return 1
+    if not args.json:
+        print(f"OK {path}: {facts['frames']} frames at {facts['fps']:g} fps, {facts['audio_samples']} audio samples "
+              f"at {facts['sample_rate']} Hz, both from 0 s, BT.709-tagged")
+    return 0
+
+
+# ---------------------------------------------------------------------------- doctor
+def cmd_doctor(args) -> int:
+    from render import backend
+
+    info = backend.init("rgb")
+    import importlib.metadata as md
+
+    versions = dict(info.versions)
+    for pkg in ("numpy", "scipy", "OpenEXR", "colour-science", "pymeshlab", "av", "soundfile", "dask",
+                "distributed", "tqdm"):
+        try:
+            versions[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            versions[pkg] = "not installed"
+    report = {"variant": info.variant, "backend": info.backend, "llvm_path": info.llvm_path,
+              "llvm_version": info.llvm_version, "llvm_source": info.llvm_source, "threads": info.threads,
+              "warnings": info.warnings, "versions": versions}
+    if args.json:
+        print(json.dumps(report, indent=1))
+    else:
+        print(f"variant:  {info.variant}")
+        print(f"backend:  {info.backend}")
+        print(f"libLLVM:  {info.llvm_path or 'none'} (version {info.llvm_version}, {info.llvm_source})")
+        print(f"threads:  {info.threads}")
+        for k, v in versions.items():
+            print(f"{k + ':':<15}{v}")
+        for w in info.warnings:
+            print(f"warning:  {w}")
+    return 0
+
+
+# ---------------------------------------------------------------------------- scans
+def cmd_scans_build(args) -> int:
+    from scans.default_face import build_makehuman, default_face_path
+
+    out = Path(args.out) if args.out else default_face_path()
+    face = build_makehuman(out)
+    print(f"wrote {out}: {len(face.vertices)} vertices, {face.n_modes} modes")
+    return 0
+
+
+# ---------------------------------------------------------------------------- farm
+def cmd_farm_run(args) -> int:
+    raise AvstimError("'avstim farm run' is not implemented yet (issue: farm); render stimuli one by one "
+                      "with 'avstim render' meanwhile")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="avstim", description=__doc__.splitlines()[0])
+    p.add_argument("-v", "--verbose", action="store_true", help="log more")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    d = sub.add_parser("demo", help="render the demo stimulus (no ../shared needed)")
+    d.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    d.add_argument("--audio", help="speech file (default: CMU ARCTIC arctic_a0007.wav from the registry)")
+    d.add_argument("--size", type=_size, default=(320, 240), help="WxH (default 320x240)")
+    d.add_argument("--spp", type=int, default=16, help="samples per pixel (default 16)")
+    d.add_argument("--fps", type=float, default=25.0)
+    d.add_argument("--scene", default="perception")
+    d.add_argument("--quiet", action="store_true", help="no progress bar")
+    d.set_defaults(func=cmd_demo)
+
+    r = sub.add_parser("render", help="render a stimulus from audio (+ optional track and face)")
+    r.add_argument("--audio", required=True)
+    r.add_argument("--track", help="face track .npz (default: estimated from the audio)")
+    r.add_argument("--face", help="face model .npz (default: the MakeHuman face)")
+    r.add_argument("--scene", default="perception", help="scene preset: perception | studio")
+    r.add_argument("--preset", default="playback", help="video preset (playback)")
+    r.add_argument("--size", type=_size, help="WxH")
+    r.add_argument("--spp", type=int)
+    r.add_argument("--fps", type=float, default=25.0)
+    r.add_argument("--stem", help="output file stem (default: the audio's)")
+    r.add_argument("--no-exr", action="store_true", help="skip the linear EXR frames")
+    r.add_argument("--out", required=True, help="output folder")
+    r.add_argument("--quiet", action="store_true")
+    r.set_defaults(func=cmd_render)
+
+    v = sub.add_parser("verify", help="check a stimulus's streams, frame count, sync and colour tags")
+    v.add_argument("video")
+    v.add_argument("--sidecar", help="sidecar JSON (default: VIDEO with .json)")
+    v.add_argument("--audio", help="source audio, when there is no sidecar")
+    v.add_argument("--json", action="store_true", help="print the result as JSON")
+    v.set_defaults(func=cmd_verify)
+
+    doc = sub.add_parser("doctor", help="show the Mitsuba variant, libLLVM, threads and versions")
+    doc.add_argument("--json", action="store_true")
+    doc.set_defaults(func=cmd_doctor)
+
+    from estimation.cli import register as register_estimate
+
+    register_estimate(sub)
+
+    s = sub.add_parser("scans", help="face models from scans / templates")
+    ssub = s.add_subparsers(dest="scans_command", required=True, metavar="SUBCOMMAND")
+    sb = ssub.add_parser("build", help="build the default MakeHuman face model")
+    sb.add_argument("--out", help="face model .npz (default: the cache)")
+    sb.set_defaults(func=cmd_scans_build)
+
+    f = sub.add_parser("farm", help="batch stimulus jobs on Dask")
+    fsub = f.add_subparsers(dest="farm_command", required=True, metavar="SUBCOMMAND")
+    fr = fsub.add_parser("run", help="run a job file")
+    fr.add_argument("job")
+    fr.set_defaults(func=cmd_farm_run)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="avstim: %(levelname)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except AvstimError as exc:
+        print(f"avstim: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("avstim: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

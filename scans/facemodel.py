@@ -1,0 +1,169 @@
+"""Face model: template mesh + deformation basis + marker map — what the renderer reads.
+
+Stored as ``.npz`` (no pickle), see ``docs/formats.md``.  Coordinates are mm in a
+right-handed model frame: +x toward the subject's **left**, +y up, +z toward the camera
+(the head-frame origin is the nose bridge between the eyes).  Recorded marker data in the
+GRID convention (+x toward the subject's right) is reflected in x on the way in
+(:func:`grid_to_model`).
+
+Deformation (Kuratate et al. 1998): ``vertices = neutral + sum_k w_k * modes[k]`` with
+mode weights from marker offsets by a linear (ridge) map
+``w = marker_map @ (marker_offsets.ravel()) + marker_map_bias``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from render.errors import AvstimError
+
+FACE_FORMAT = "avstim-face/1"
+# reflection between the GRID head frame (x = subject's right) and the model frame
+GRID_TO_MODEL = np.diag([-1.0, 1.0, 1.0])
+
+
+def grid_to_model(points: np.ndarray) -> np.ndarray:
+    """(…, 3) GRID head-frame coordinates -> model frame (reflect x)."""
+    return np.asarray(points) @ GRID_TO_MODEL
+
+
+@dataclass
+class FaceModel:
+    """A deformable face.
+
+    Attributes
+    ----------
+    vertices : (N, 3) float   neutral vertex positions, mm
+    faces : (F, 3) int        triangles
+    face_part : (F,) int      index into ``part_names`` per triangle
+    part_names : tuple[str]   e.g. ('skin', 'eyes', 'teeth', 'mouth')
+    modes : (K, N, 3) float   deformation modes (mm per unit weight)
+    marker_vertex : (M,) int  vertex index of each marker
+    marker_names : tuple[str]
+    marker_map : (K, 3M) float, marker_map_bias : (K,) float
+    weight_limit : (K,) float  |w_k| is clipped to this (the range seen in the postures)
+    provenance : dict
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    face_part: np.ndarray
+    part_names: tuple[str, ...]
+    modes: np.ndarray
+    marker_vertex: np.ndarray
+    marker_names: tuple[str, ...]
+    marker_map: np.ndarray
+    marker_map_bias: np.ndarray
+    weight_limit: np.ndarray
+    provenance: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.vertices = np.asarray(self.vertices, dtype=np.float64)
+        self.faces = np.asarray(self.faces, dtype=np.int64)
+        self.face_part = np.asarray(self.face_part, dtype=np.int64)
+        self.modes = np.asarray(self.modes, dtype=np.float64)
+        self.marker_vertex = np.asarray(self.marker_vertex, dtype=np.int64)
+        self.marker_map = np.asarray(self.marker_map, dtype=np.float64)
+        self.marker_map_bias = np.asarray(self.marker_map_bias, dtype=np.float64)
+        self.weight_limit = np.asarray(self.weight_limit, dtype=np.float64)
+        self.part_names = tuple(map(str, self.part_names))
+        self.marker_names = tuple(map(str, self.marker_names))
+        self.validate()
+
+    def validate(self, where: str = "face model") -> None:
+        N = self.vertices.shape[0] if self.vertices.ndim == 2 else -1
+        if self.vertices.ndim != 2 or self.vertices.shape[1] != 3 or N < 3:
+            raise AvstimError(f"{where}: field 'vertices' has shape {self.vertices.shape}; expected (N, 3)")
+        if self.faces.ndim != 2 or self.faces.shape[1] != 3:
+            raise AvstimError(f"{where}: field 'faces' has shape {self.faces.shape}; expected (F, 3) triangles")
+        if self.faces.size and (self.faces.min() < 0 or self.faces.max() >= N):
+            raise AvstimError(f"{where}: field 'faces' indexes vertex {self.faces.max()} but there are {N} vertices")
+        if self.face_part.shape != (self.faces.shape[0],):
+            raise AvstimError(f"{where}: field 'face_part' has shape {self.face_part.shape}; expected ({self.faces.shape[0]},)")
+        if self.modes.ndim != 3 or self.modes.shape[1:] != (N, 3):
+            raise AvstimError(
+                f"{where}: field 'modes' has shape {self.modes.shape} but the mesh has {N} vertices; "
+                f"expected (K, {N}, 3) — rebuild the face model with 'avstim scans build'")
+        K = self.modes.shape[0]
+        M = len(self.marker_names)
+        if self.marker_vertex.shape != (M,) or (M and self.marker_vertex.max() >= N):
+            raise AvstimError(f"{where}: field 'marker_vertex' must be {M} vertex indices < {N}")
+        if self.marker_map.shape != (K, 3 * M) or self.marker_map_bias.shape != (K,):
+            raise AvstimError(f"{where}: field 'marker_map' has shape {self.marker_map.shape}; expected ({K}, {3 * M})")
+        if self.weight_limit.shape != (K,):
+            raise AvstimError(f"{where}: field 'weight_limit' has shape {self.weight_limit.shape}; expected ({K},)")
+        for name in ("vertices", "modes", "marker_map"):
+            if not np.isfinite(getattr(self, name)).all():
+                raise AvstimError(f"{where}: field '{name}' holds NaN/inf; rebuild the face model")
+
+    @property
+    def n_modes(self) -> int:
+        return int(self.modes.shape[0])
+
+    def marker_positions(self) -> np.ndarray:
+        """(M, 3) neutral marker positions, mm."""
+        return self.vertices[self.marker_vertex]
+
+    def weights_from_marker_offsets(self, offsets: np.ndarray) -> np.ndarray:
+        """Mode weights (T, K) from marker offsets (T, M, 3) mm in the model frame."""
+        offsets = np.asarray(offsets, dtype=np.float64)
+        M = len(self.marker_names)
+        if offsets.ndim != 3 or offsets.shape[1:] != (M, 3):
+            raise AvstimError(f"marker offsets have shape {offsets.shape}; expected (T, {M}, 3)")
+        w = offsets.reshape(len(offsets), -1) @ self.marker_map.T + self.marker_map_bias
+        return np.clip(w, -self.weight_limit, self.weight_limit)
+
+    def deform(self, weights: np.ndarray) -> np.ndarray:
+        """Vertices (N, 3) for mode weights (K,)."""
+        weights = np.asarray(weights, dtype=np.float64)
+        if weights.shape != (self.n_modes,):
+            raise AvstimError(f"mode weights have shape {weights.shape}; expected ({self.n_modes},)")
+        return self.vertices + np.tensordot(weights, self.modes, axes=1)
+
+    # ------------------------------------------------------------------ files
+    def save(self, path: str | os.PathLike) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=path.parent)
+        os.close(fd)
+        try:
+            np.savez_compressed(
+                tmp, format=np.array(FACE_FORMAT), vertices=self.vertices.astype(np.float32),
+                faces=self.faces.astype(np.int32), face_part=self.face_part.astype(np.int8),
+                part_names=np.array(self.part_names), modes=self.modes.astype(np.float32),
+                marker_vertex=self.marker_vertex.astype(np.int32), marker_names=np.array(self.marker_names),
+                marker_map=self.marker_map, marker_map_bias=self.marker_map_bias,
+                weight_limit=self.weight_limit, provenance=np.array(json.dumps(self.provenance)))
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "FaceModel":
+        path = Path(path)
+        if not path.is_file():
+            raise AvstimError(f"{path}: face model file not found; build one with 'avstim scans build' "
+                              "or leave out --face to use the default face")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                d = {k: z[k] for k in z.files}
+        except Exception as exc:  # noqa: BLE001
+            raise AvstimError(f"{path}: not a readable face model .npz ({exc.__class__.__name__}); "
+                              "build one with 'avstim scans build'") from None
+        fields = ("vertices", "faces", "face_part", "part_names", "modes", "marker_vertex", "marker_names",
+                  "marker_map", "marker_map_bias", "weight_limit")
+        for key in fields:
+            if key not in d:
+                raise AvstimError(f"{path}: face model is missing field '{key}'; rebuild it with 'avstim scans build'")
+        try:
+            return cls(**{k: d[k] for k in fields}, provenance=json.loads(str(d.get("provenance", "{}"))))
+        except AvstimError as exc:
+            raise AvstimError(str(exc).replace("face model:", f"{path}:", 1)) from None

@@ -1,0 +1,179 @@
+"""Scene presets as plain, JSON-able dicts, turned into ``mi.load_dict`` input by
+:func:`mitsuba_dict` (like Mitsuba's ``cornell_box()``): tests and jobs can tweak any
+field before loading.
+
+Units: millimetres.  The head's model frame (origin at the nose bridge, +y up, +z toward
+the camera) is placed at the world origin.  Emitter radiance is relative: frames are
+exposed so that a Lambertian white card at the face (see :func:`reference_white`)
+reaches the display's white.
+
+Presets
+-------
+``perception``: frontal, even lighting (two large soft boxes at +-35 deg plus a top
+fill), plain mid-grey background, the face filling the frame — the usual framing of
+audiovisual speech studies.
+``studio``: key + fill + rim area lights of physical size, neutral backdrop, looser
+head-and-shoulders framing.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+
+from render.errors import AvstimError
+
+SENSOR_WIDTH_MM = 36.0  # full-frame sensor; focal lengths are full-frame equivalents
+
+
+def _light(name, position, size_mm, radiance, target=(0.0, -40.0, 0.0)):
+    return {"name": name, "position": list(position), "target": list(target),
+            "size_mm": list(size_mm), "radiance": list(radiance)}
+
+
+_BASE = {
+    "width": 320, "height": 240, "spp": 16, "fps": 25.0,
+    "max_depth": 5, "sampler": "stratified",
+    "camera": {"distance_mm": 700.0, "focal_mm": 85.0, "target": [0.0, -38.0, 0.0], "height_mm": 0.0},
+    "background": {"reflectance": [0.18, 0.18, 0.18], "distance_mm": 450.0, "size_mm": 4000.0},
+    "environment": 0.02,  # dim uniform ambient (room bounce), relative radiance
+}
+
+PRESETS = {
+    "perception": {
+        **_BASE,
+        "camera": {"distance_mm": 620.0, "focal_mm": 100.0, "target": [0.0, -38.0, 0.0], "height_mm": 0.0},
+        "lights": [
+            _light("left", (-420.0, 60.0, 600.0), (500.0, 500.0), (1.0, 1.0, 1.0)),
+            _light("right", (420.0, 60.0, 600.0), (500.0, 500.0), (1.0, 1.0, 1.0)),
+            _light("top", (0.0, 650.0, 300.0), (500.0, 300.0), (0.5, 0.5, 0.5)),
+        ],
+    },
+    "studio": {
+        **_BASE,
+        "camera": {"distance_mm": 1100.0, "focal_mm": 85.0, "target": [0.0, -70.0, 0.0], "height_mm": 0.0},
+        "lights": [
+            _light("key", (-600.0, 350.0, 700.0), (600.0, 600.0), (1.6, 1.55, 1.5)),
+            _light("fill", (700.0, 0.0, 800.0), (900.0, 900.0), (0.35, 0.36, 0.38)),
+            _light("rim", (250.0, 450.0, -600.0), (300.0, 600.0), (1.2, 1.2, 1.25)),
+        ],
+        "background": {"reflectance": [0.25, 0.25, 0.25], "distance_mm": 700.0, "size_mm": 5000.0},
+    },
+}
+
+
+def get(name: str, **overrides) -> dict:
+    """A deep copy of preset ``name`` with top-level ``overrides`` applied and checked."""
+    if name not in PRESETS:
+        raise AvstimError(f"scene preset {name!r} is not known; valid names: {', '.join(sorted(PRESETS))}")
+    spec = copy.deepcopy(PRESETS[name])
+    for key, value in overrides.items():
+        if value is None:
+            continue
+        if key not in spec:
+            raise AvstimError(f"scene preset {name!r} has no field {key!r}; valid fields: {', '.join(sorted(spec))}")
+        spec[key] = value
+    spec["name"] = name
+    validate(spec)
+    return spec
+
+
+def validate(spec: dict) -> None:
+    for key in ("width", "height", "spp"):
+        v = spec.get(key)
+        if not isinstance(v, (int, np.integer)) or v < 1:
+            raise AvstimError(f"scene field '{key}' is {v!r}; it must be a positive integer")
+    if not (isinstance(spec.get("fps"), (int, float)) and spec["fps"] > 0):
+        raise AvstimError(f"scene field 'fps' is {spec.get('fps')!r}; it must be a positive number")
+    if spec["sampler"] not in ("independent", "stratified", "multijitter", "ldsampler"):
+        raise AvstimError(f"scene field 'sampler' is {spec['sampler']!r}; use stratified, multijitter, "
+                          "ldsampler or independent")
+
+
+def fov_deg(spec: dict) -> float:
+    """Horizontal field of view from the focal length on a 36 mm sensor."""
+    return math.degrees(2.0 * math.atan(SENSOR_WIDTH_MM / (2.0 * spec["camera"]["focal_mm"])))
+
+
+def camera_origin(spec: dict) -> np.ndarray:
+    cam = spec["camera"]
+    t = np.asarray(cam["target"], float)
+    return np.array([t[0], t[1] + cam.get("height_mm", 0.0), t[2] + cam["distance_mm"]])
+
+
+def _rect_frame(light: dict):
+    p = np.asarray(light["position"], float)
+    n = np.asarray(light["target"], float) - p
+    n /= np.linalg.norm(n)
+    up = np.array([0.0, 1.0, 0.0]) if abs(n[1]) < 0.99 else np.array([0.0, 0.0, 1.0])
+    u = np.cross(up, n)
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    return p, n, u, v
+
+
+def reference_white(spec: dict, point=(0.0, -38.0, 0.0), normal=None, n=48) -> np.ndarray:
+    """RGB radiance of a Lambertian white card at ``point`` facing the camera.
+
+    Direct light only (numerical integration over each rectangular emitter, no
+    occlusion) plus the uniform environment: ``L = E / pi``.
+    """
+    x = np.asarray(point, float)
+    nrm = camera_origin(spec) - x if normal is None else np.asarray(normal, float)
+    nrm = nrm / np.linalg.norm(nrm)
+    total = np.full(3, float(spec.get("environment", 0.0)))  # E/pi of a uniform sky = its radiance
+    g = (np.arange(n) + 0.5) / n - 0.5
+    for light in spec["lights"]:
+        p, ln, u, v = _rect_frame(light)
+        w, h = light["size_mm"]
+        pts = p + g[:, None, None] * w * u + g[None, :, None] * h * v
+        d = pts - x
+        r2 = (d ** 2).sum(-1)
+        dn = d / np.sqrt(r2)[..., None]
+        cos_p = np.clip(dn @ nrm, 0.0, None)
+        cos_l = np.clip(-(dn @ ln), 0.0, None)
+        E = (cos_p * cos_l / r2).sum() * (w * h) / n ** 2
+        total += np.asarray(light["radiance"], float) * E / math.pi
+    return total
+
+
+def mitsuba_dict(spec: dict, shapes: dict, *, mi) -> dict:
+    """``mi.load_dict`` input: camera, lights, backdrop + the given shapes (name -> object/dict)."""
+    T = mi.ScalarTransform4f
+    cam = spec["camera"]
+    origin = camera_origin(spec)
+    sampler = {"type": spec["sampler"], "sample_count": int(spec["spp"])}
+    d = {
+        "type": "scene",
+        "integrator": {"type": "path", "max_depth": int(spec["max_depth"])},
+        "sensor": {
+            "type": "perspective",
+            "fov": fov_deg(spec), "fov_axis": "x",
+            "near_clip": 10.0, "far_clip": 20000.0,
+            "to_world": T().look_at(origin=origin.tolist(), target=list(cam["target"]), up=[0, 1, 0]),
+            "sampler": sampler,
+            "film": {"type": "hdrfilm", "width": int(spec["width"]), "height": int(spec["height"]),
+                     "rfilter": {"type": "gaussian"}, "pixel_format": "rgb"},
+        },
+        "environment": {"type": "constant", "radiance": {"type": "rgb", "value": [float(spec["environment"])] * 3}},
+    }
+    for light in spec["lights"]:
+        p, _, _, _ = _rect_frame(light)
+        w, h = light["size_mm"]
+        d["light_" + light["name"]] = {
+            "type": "rectangle",
+            "to_world": T().look_at(origin=p.tolist(), target=list(light["target"]), up=[0, 1, 0])
+            @ T().scale([w / 2.0, h / 2.0, 1.0]),
+            "emitter": {"type": "area", "radiance": {"type": "rgb", "value": list(light["radiance"])}},
+        }
+    bg = spec["background"]
+    s = bg["size_mm"] / 2.0
+    d["backdrop"] = {
+        "type": "rectangle",
+        "to_world": T().translate([0.0, 0.0, -bg["distance_mm"]]) @ T().scale([s, s, 1.0]),
+        "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": list(bg["reflectance"])}},
+    }
+    d.update(shapes)
+    return d

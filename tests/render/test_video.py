@@ -1,0 +1,108 @@
+"""Real PyAV/ffmpeg streams: the writer's output passes verify; broken files fail it."""
+
+import fractions
+
+import av
+import numpy as np
+import pytest
+
+from render.video import StimulusWriter, verify
+
+FPS, SR, W, H = 25, 16000, 64, 48
+
+
+def _frames(n):
+    rng = np.random.default_rng(0)
+    return [rng.integers(0, 255, (H, W, 3), dtype=np.uint8) for _ in range(n)]
+
+
+def _audio(n_frames):
+    t = np.arange(int(n_frames * SR / FPS)) / SR
+    return 0.3 * np.sin(2 * np.pi * 220 * t)
+
+
+def _write(path, frames, audio):
+    w = StimulusWriter(path, width=W, height=H, fps=FPS, audio=audio, sample_rate=SR)
+    for f in frames:
+        w.add_frame(f)
+    return w.finish()
+
+
+def _raw(path, frames, audio, *, tag=True, audio_offset=0):
+    """Encode without the writer (for deliberately broken files)."""
+    out = av.open(str(path), "w")
+    vs = out.add_stream("libx264", rate=FPS)
+    vs.width, vs.height, vs.pix_fmt = W, H, "yuv420p"
+    if tag:
+        cc = vs.codec_context
+        cc.color_primaries, cc.color_trc, cc.colorspace = 1, 13, 1
+    a = out.add_stream("flac", rate=SR)
+    a.layout = "mono"
+    for i, f in enumerate(frames):
+        fr = av.VideoFrame.from_ndarray(f, format="rgb24")
+        fr.pts = i
+        for p in vs.encode(fr):
+            out.mux(p)
+    for p in vs.encode():
+        out.mux(p)
+    pcm = (np.concatenate([np.zeros(audio_offset), audio]) * 32767).astype(np.int16)
+    af = av.AudioFrame.from_ndarray(pcm[None], format="s16", layout="mono")
+    af.sample_rate, af.pts, af.time_base = SR, 0, fractions.Fraction(1, SR)
+    for p in a.encode(af):
+        out.mux(p)
+    for p in a.encode():
+        out.mux(p)
+    out.close()
+    return path
+
+
+@pytest.mark.parametrize("n", [30, 150])
+def test_writer_output_verifies(tmp_path, n):
+    p = _write(tmp_path / "ok.mp4", _frames(n), _audio(n))
+    problems, facts = verify(p, audio_samples=len(_audio(n)), sample_rate=SR, fps=FPS)
+    assert problems == []
+    assert facts["frames"] == n and facts["audio_samples"] == len(_audio(n))
+    assert facts["color_primaries"] == 1 and facts["colorspace"] == 1 and facts["color_trc"] == 13
+    assert not list(tmp_path.glob(".tmp-*"))
+
+
+def test_dropped_frame_fails(tmp_path):
+    n = 30
+    p = _raw(tmp_path / "drop.mp4", _frames(n - 1), _audio(n))
+    problems, _ = verify(p, audio_samples=len(_audio(n)), sample_rate=SR)
+    assert any("frames" in m for m in problems)
+
+
+def test_audio_shifted_by_one_frame_fails(tmp_path):
+    n = 30
+    p = _raw(tmp_path / "shift.mp4", _frames(n), _audio(n), audio_offset=SR // FPS)
+    problems, _ = verify(p, audio_samples=len(_audio(n)), sample_rate=SR)
+    assert any("audio has" in m for m in problems)
+
+
+def test_untagged_h264_fails(tmp_path):
+    n = 10
+    p = _raw(tmp_path / "untagged.mp4", _frames(n), _audio(n), tag=False)
+    problems, _ = verify(p, audio_samples=len(_audio(n)), sample_rate=SR)
+    assert any("colour tags" in m for m in problems)
+
+
+def test_not_a_video(tmp_path):
+    p = tmp_path / "x.mp4"
+    p.write_text("hello")
+    problems, _ = verify(p)
+    assert problems and "cannot be opened" in problems[0]
+
+
+def test_abort_leaves_nothing(tmp_path):
+    w = StimulusWriter(tmp_path / "a.mp4", width=W, height=H, fps=FPS, audio=_audio(1), sample_rate=SR)
+    w.add_frame(_frames(1)[0])
+    w.abort()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_odd_size_rejected(tmp_path):
+    from render.errors import AvstimError
+
+    with pytest.raises(AvstimError, match="must be even"):
+        StimulusWriter(tmp_path / "a.mp4", width=63, height=48, fps=FPS, audio=_audio(1), sample_rate=SR)
