@@ -1,0 +1,67 @@
+"""Audio file loading for the estimators.
+
+``load_audio`` reads any file soundfile understands (WAV, FLAC, OGG, ...), mixes it to
+mono (mean of the channels) and optionally resamples it with
+``scipy.signal.resample_poly`` (logging a warning when it does).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+
+from render.errors import AvstimError
+
+log = logging.getLogger(__name__)
+
+
+def resample(audio: np.ndarray, rate_in: float, rate_out: float) -> np.ndarray:
+    """Resample a mono signal (N,) from ``rate_in`` to ``rate_out`` Hz (polyphase)."""
+    from scipy.signal import resample_poly
+
+    audio = np.asarray(audio, dtype=np.float64)
+    if audio.ndim != 1:
+        raise AvstimError(f"audio has shape {audio.shape}; expected a mono (N,) signal - mix the channels first")
+    if rate_in == rate_out:
+        return audio
+    frac = Fraction(float(rate_out) / float(rate_in)).limit_denominator(10000)
+    return resample_poly(audio, frac.numerator, frac.denominator)
+
+
+def load_audio(path: str | os.PathLike, *, target_rate: float | None = None) -> tuple[np.ndarray, int]:
+    """Read an audio file as mono float64 in [-1, 1].
+
+    Parameters
+    ----------
+    path : file path
+    target_rate : if given and different from the file's rate, the signal is resampled
+        to it (a warning is logged).
+
+    Returns
+    -------
+    audio : (N,) float64
+    sample_rate : int
+    """
+    import soundfile as sf
+
+    path = Path(path)
+    if not path.is_file():
+        raise AvstimError(f"{path}: audio file not found; pass an existing .wav/.flac file")
+    try:
+        data, rate = sf.read(str(path), dtype="float64", always_2d=True)
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user error
+        raise AvstimError(f"{path}: not a readable audio file ({exc.__class__.__name__}: {exc}); "
+                          "convert it to WAV or FLAC (e.g. with ffmpeg)") from None
+    if data.shape[0] == 0:
+        raise AvstimError(f"{path}: audio file holds no samples; pass a non-empty recording")
+    audio = data.mean(axis=1) if data.shape[1] > 1 else data[:, 0]
+    rate = int(rate)
+    if target_rate is not None and int(round(target_rate)) != rate:
+        log.warning("%s: resampled audio from %d Hz to %d Hz", path, rate, int(round(target_rate)))
+        audio = resample(audio, rate, int(round(target_rate)))
+        rate = int(round(target_rate))
+    return audio, rate

@@ -1,0 +1,140 @@
+"""Storage of fitted estimators as small ``.npz`` files (no pickle).
+
+Each file holds ``format`` (``"avstim-estimator/1"``), ``class`` (estimator class
+name), ``params`` (json of ``get_params()``), ``meta`` (json: method name, feature
+settings such as sample rate and window, training data summary) and one array per
+learned attribute, keyed ``state__<name>``.
+
+Shipped files (in ``estimation/models/``): ``face_pca.npz``, ``face_<method>.npz``
+for each face method, ``head_<method>.npz`` for each head method.  Retrain with
+``avstim estimate train --data ../shared/data/grid_s1 --out estimation/models``.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from render.errors import AvstimError
+
+MODEL_FORMAT = "avstim-estimator/1"
+MODELS_DIR = Path(__file__).resolve().parent / "models"
+RETRAIN_HINT = "retrain with 'avstim estimate train --data ../shared/data/grid_s1 --out estimation/models'"
+
+
+def _classes() -> dict:
+    from .context import ContextRidge, QuadContextRidge
+    from .head import HeadContextRidge, HeadLinear
+    from .linear import LinearFaceEstimator
+    from .nn import PaperNN
+    from .pca import FacePCA
+
+    return {c.__name__: c for c in (FacePCA, LinearFaceEstimator, ContextRidge, QuadContextRidge, HeadContextRidge,
+                                    HeadLinear, PaperNN)}
+
+
+def _jsonable(v):
+    if isinstance(v, (tuple, list)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def save_model(estimator, path: str | os.PathLike, *, meta: dict | None = None) -> Path:
+    """Write a fitted estimator to ``path`` (.npz) atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {f"state__{k}": np.asarray(v) for k, v in estimator.state().items()}
+    arrays["format"] = np.array(MODEL_FORMAT)
+    arrays["class"] = np.array(type(estimator).__name__)
+    arrays["params"] = np.array(json.dumps({k: _jsonable(v) for k, v in estimator.get_params().items()}))
+    arrays["meta"] = np.array(json.dumps(meta or {}))
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=path.parent)
+    os.close(fd)
+    try:
+        np.savez_compressed(tmp, **arrays)
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; shipped models must be readable by all
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_model(path: str | os.PathLike):
+    """Read an estimator written by :func:`save_model`; its ``meta`` dict is set as ``.meta``."""
+    path = Path(path)
+    if not path.is_file():
+        raise AvstimError(f"{path}: model file not found; {RETRAIN_HINT}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except Exception as exc:  # noqa: BLE001
+        raise AvstimError(f"{path}: not a readable model file ({exc.__class__.__name__}); {RETRAIN_HINT}") from None
+    if str(data.get("format", "")) != MODEL_FORMAT:
+        raise AvstimError(f"{path}: field 'format' is {str(data.get('format', 'missing'))!r}, "
+                          f"expected {MODEL_FORMAT!r}; {RETRAIN_HINT}")
+    cls_name = str(data["class"])
+    classes = _classes()
+    if cls_name not in classes:
+        raise AvstimError(f"{path}: field 'class' names unknown estimator {cls_name!r}; {RETRAIN_HINT}")
+    params = json.loads(str(data["params"]))
+    params = {k: tuple(v) if isinstance(v, list) else v for k, v in params.items()}
+    est = classes[cls_name](**params)
+    est.set_state({k[len("state__"):]: v for k, v in data.items() if k.startswith("state__")})
+    est.meta = json.loads(str(data["meta"]))
+    return est
+
+
+def face_model_path(method: str, models_dir=None) -> Path:
+    return Path(models_dir or MODELS_DIR) / f"face_{method}.npz"
+
+
+def head_model_path(method: str, models_dir=None) -> Path:
+    return Path(models_dir or MODELS_DIR) / f"head_{method}.npz"
+
+
+def pca_path(models_dir=None) -> Path:
+    return Path(models_dir or MODELS_DIR) / "face_pca.npz"
+
+
+@functools.lru_cache(maxsize=16)
+def _cached(path: str, mtime: float):
+    return load_model(path)
+
+
+def _load(path: Path):
+    if not path.is_file():
+        raise AvstimError(f"{path}: model file not found; {RETRAIN_HINT}")
+    return _cached(str(path), path.stat().st_mtime)
+
+
+def load_face_model(method: str | None = None, *, models_dir=None):
+    """Fitted face estimator (features (T, 11) -> PCs (T, K)) for ``method``."""
+    from .face import DEFAULT_FACE_METHOD, FACE_METHODS
+
+    method = method or DEFAULT_FACE_METHOD
+    if method not in FACE_METHODS:
+        raise AvstimError(f"face method '{method}' is unknown; choose one of: {', '.join(FACE_METHODS)}")
+    return _load(face_model_path(method, models_dir))
+
+
+def load_head_model(method: str | None = None, *, models_dir=None):
+    """Fitted head estimator (head features (T, 3) -> pose (T, 6)) for ``method``."""
+    from .head import DEFAULT_HEAD_METHOD, HEAD_METHODS
+
+    method = method or DEFAULT_HEAD_METHOD
+    if method not in HEAD_METHODS:
+        raise AvstimError(f"head method '{method}' is unknown; choose one of: {', '.join(HEAD_METHODS)}")
+    return _load(head_model_path(method, models_dir))
+
+
+def load_pca(*, models_dir=None):
+    """The face PCA (mean (M, 3), components (K, M, 3)) the face models predict."""
+    return _load(pca_path(models_dir))

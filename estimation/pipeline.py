@@ -1,0 +1,90 @@
+"""Speech audio -> :class:`FaceTrack` with the shipped models.
+
+``estimate_track`` computes, for frame ``i`` at ``i / fps`` s, the acoustic features
+(:mod:`estimation.features`) and F0 (:mod:`estimation.f0`) with the settings the models
+were trained with (stored in the model files), predicts face PCs with the face
+method and within-utterance head motion with the head method, and packs them with the
+face PCA into a track.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from render.errors import AvstimError
+
+from .audio import resample
+from .f0 import extract_f0
+from .features import acoustic_features
+from .head import head_features
+from .models import load_face_model, load_head_model, load_pca
+from .track import FaceTrack
+
+log = logging.getLogger(__name__)
+
+
+def estimate_track(audio: np.ndarray, sample_rate: float, *, fps: float = 25.0, n_frames: int | None = None,
+                   face_method: str | None = None, head_method: str | None = None, source: str = "",
+                   models_dir=None) -> FaceTrack:
+    """Estimate a face track from mono speech audio.
+
+    Parameters
+    ----------
+    audio : (N,) float mono, full scale 1 (a (N, C) array is mixed to mono)
+    sample_rate : Hz; resampled to the models' rate (16 kHz) with a warning if different
+    fps : output frame rate; frame ``i`` at ``i / fps`` s
+    n_frames : default ``round(fps * N / sample_rate)``
+    face_method, head_method : names (defaults: ``DEFAULT_FACE_METHOD`` / ``DEFAULT_HEAD_METHOD``)
+
+    Returns
+    -------
+    FaceTrack with ``face_pcs`` (T, K), ``head_pose`` (T, 6) (motion about the reference pose).
+    """
+    from .face import DEFAULT_FACE_METHOD
+    from .head import DEFAULT_HEAD_METHOD
+
+    face_method = face_method or DEFAULT_FACE_METHOD
+    head_method = head_method or DEFAULT_HEAD_METHOD
+    audio = np.asarray(audio, dtype=np.float64)
+    if audio.ndim == 2:
+        audio = audio.mean(axis=1)
+    if audio.ndim != 1:
+        raise AvstimError(f"estimate_track: audio has shape {audio.shape}; expected (N,) mono or (N, C)")
+    if not (np.isfinite(sample_rate) and sample_rate > 0):
+        raise AvstimError(f"estimate_track: sample_rate={sample_rate!r}; pass the audio's rate in Hz")
+    if not (np.isfinite(fps) and fps > 0):
+        raise AvstimError(f"estimate_track: fps={fps!r}; pass a positive frame rate")
+    if not np.all(np.isfinite(audio)):
+        raise AvstimError("estimate_track: audio holds NaN/inf samples; clean the signal first")
+    face = load_face_model(face_method, models_dir=models_dir)
+    head = load_head_model(head_method, models_dir=models_dir)
+    pca = load_pca(models_dir=models_dir)
+    meta = pca.meta
+    rate = float(meta.get("sample_rate", 16000))
+    window_s = float(meta.get("window_s", 0.04))
+    n_min = int(np.ceil(window_s * sample_rate))
+    if audio.shape[0] < n_min:
+        raise AvstimError(f"estimate_track: audio is {audio.shape[0]} samples ({audio.shape[0] / sample_rate * 1000:.1f} ms), "
+                          f"shorter than one {window_s * 1000:.0f} ms analysis window; pass at least "
+                          f"{n_min} samples (pad the recording with silence)")
+    duration = audio.shape[0] / sample_rate
+    if n_frames is None:
+        n_frames = max(1, int(round(fps * duration)))
+    if n_frames < 1:
+        raise AvstimError(f"estimate_track: n_frames={n_frames}; pass a positive frame count")
+    if int(round(sample_rate)) != int(round(rate)):
+        log.warning("estimate_track: resampling audio from %g Hz to the models' %g Hz", sample_rate, rate)
+        audio = resample(audio, sample_rate, rate)
+    times = np.arange(n_frames) / fps
+    feats = acoustic_features(audio, rate, times, window_s=window_s, order=int(meta.get("lpc_order", 10)))
+    f0 = extract_f0(audio, rate, times, fmin=float(meta.get("f0_min", 60)), fmax=float(meta.get("f0_max", 400)))
+    pcs = face.predict(feats)
+    pose = head.predict(head_features(f0, feats[:, -1]))
+    if not (np.all(np.isfinite(pcs)) and np.all(np.isfinite(pose))):  # defensive: should not happen
+        raise AvstimError("estimate_track: the models produced NaN/inf; retrain them with 'avstim estimate train'")
+    src = source or "audio"
+    return FaceTrack(fps=float(fps), face_pcs=pcs, head_pose=pose, pca_mean=pca.mean_, pca_basis=pca.components_,
+                     marker_names=tuple(meta.get("marker_names", [f"m{i}" for i in range(pca.mean_.shape[0])])),
+                     source=f"{src}; face={face_method}; head={head_method}")

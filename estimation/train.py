@@ -1,0 +1,297 @@
+"""Training and evaluation of the shipped estimators on a recording folder.
+
+A recording folder is laid out like ``../shared/data/grid_s1``: ``manifest.json``
+(``utterances[].id``) and per utterance ``<id>.flac`` (mono) + ``<id>.npz``
+(``markers`` (T, M, 3) mm with NaN on invalid frames, ``valid`` (T,), ``head_pose``
+(T, 6), ``fps``, ``marker_names``).  Frame ``i`` is at ``i / fps`` s.
+
+Targets
+-------
+* face: markers with each utterance's mean shape (over its valid frames) removed and
+  the global mean shape added back; a 7-component :class:`FacePCA` is fitted on them
+  and gives the PCs.  So ``pca_mean`` is the dataset-mean face and the PCs describe
+  within-utterance motion (the renderer animates motion about a neutral shape);
+* head: ``head_pose`` minus the utterance's mean pose.
+
+Held-out split (``split_ids``): ids sorted by their ``sha1`` hex digest; the last
+``holdout`` fraction (default 20 %) is the test set.  ``evaluate`` trains on the rest
+and reports on the test set (or, with ``models_dir``, scores stored models on every
+utterance of the folder).
+
+Scores: Pearson r pooled over frames, with each coordinate centred by its mean within
+its utterance (invalid frames masked): ``r_T`` over all markers x axes, ``r_regions``
+over the markers of each region, ``r_pc`` per face PC, ``r_head`` per pose component.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from render.errors import AvstimError
+
+from .audio import load_audio
+from .f0 import extract_f0
+from .face import DEFAULT_FACE_METHOD, FACE_METHODS, make_face_estimator
+from .features import acoustic_features
+from .head import DEFAULT_HEAD_METHOD, HEAD_METHODS, head_features, make_head_estimator
+from .models import face_model_path, head_model_path, load_model, pca_path, save_model
+from .pca import FacePCA
+
+log = logging.getLogger(__name__)
+
+SAMPLE_RATE = 16000
+WINDOW_S = 0.04
+LPC_ORDER = 10
+F0_RANGE = (60.0, 400.0)
+N_COMPONENTS = 7
+REGIONS = {
+    "chin": ("chin_",),
+    "upper_lip": ("ul_",),
+    "lower_lip": ("ll_",),
+    "lip_corner": ("lc_",),
+    "cheek": ("cheek_",),
+}
+
+
+def feature_meta() -> dict:
+    """Feature settings stored with every model (the pipeline reuses them)."""
+    return {"sample_rate": SAMPLE_RATE, "window_s": WINDOW_S, "lpc_order": LPC_ORDER,
+            "f0_min": F0_RANGE[0], "f0_max": F0_RANGE[1]}
+
+
+def list_ids(data_dir) -> list[str]:
+    """Utterance ids from ``<data_dir>/manifest.json``."""
+    data_dir = Path(data_dir)
+    man = data_dir / "manifest.json"
+    if not man.is_file():
+        raise AvstimError(f"{man}: manifest not found; pass --data a recording folder such as ../shared/data/grid_s1")
+    try:
+        m = json.loads(man.read_text())
+        ids = [str(u["id"]) for u in m["utterances"]]
+    except Exception as exc:  # noqa: BLE001
+        raise AvstimError(f"{man}: field 'utterances[].id' unreadable ({exc.__class__.__name__}); "
+                          "the manifest must list the utterance ids") from None
+    if not ids:
+        raise AvstimError(f"{man}: lists no utterances; pass a folder with recordings")
+    return ids
+
+
+def split_ids(ids, holdout: float = 0.2) -> tuple[list[str], list[str]]:
+    """(train, test): ids sorted by sha1 hex digest, last ``holdout`` fraction = test."""
+    order = sorted(ids, key=lambda i: hashlib.sha1(i.encode()).hexdigest())
+    n_test = int(round(len(order) * holdout))
+    return order[: len(order) - n_test], order[len(order) - n_test:]
+
+
+@dataclass
+class Utterance:
+    id: str
+    features: np.ndarray  # (T, 11)
+    f0: np.ndarray  # (T,)
+    markers: np.ndarray  # (T, M, 3), NaN on invalid
+    head_pose: np.ndarray  # (T, 6), NaN on invalid
+    valid: np.ndarray  # (T,) bool
+
+    @property
+    def centred_markers(self) -> np.ndarray:
+        m = self.markers[self.valid]
+        return self.markers - (m.mean(axis=0) if m.size else 0.0)
+
+    @property
+    def centred_pose(self) -> np.ndarray:
+        p = self.head_pose[self.valid]
+        return self.head_pose - (p.mean(axis=0) if p.size else 0.0)
+
+    @property
+    def head_inputs(self) -> np.ndarray:
+        return head_features(self.f0, self.features[:, -1])
+
+
+@dataclass
+class Dataset:
+    utterances: list[Utterance]
+    marker_names: tuple[str, ...]
+    fps: float
+    meta: dict = field(default_factory=dict)
+
+    def subset(self, ids) -> "Dataset":
+        keep = set(ids)
+        return Dataset([u for u in self.utterances if u.id in keep], self.marker_names, self.fps, self.meta)
+
+
+def load_utterance(data_dir, uid: str) -> tuple[Utterance, tuple[str, ...], float]:
+    data_dir = Path(data_dir)
+    npz = data_dir / f"{uid}.npz"
+    if not npz.is_file():
+        raise AvstimError(f"{npz}: motion file listed in the manifest is missing; restore it or drop the id")
+    with np.load(npz, allow_pickle=False) as z:
+        for key in ("markers", "head_pose", "fps", "marker_names"):
+            if key not in z.files:
+                raise AvstimError(f"{npz}: missing field '{key}'; the file must follow the grid_s1 layout")
+        markers = z["markers"].astype(np.float64)
+        pose = z["head_pose"].astype(np.float64)
+        fps = float(z["fps"])
+        names = tuple(str(n) for n in z["marker_names"].tolist())
+        valid = z["valid"].astype(bool) if "valid" in z.files else np.ones(markers.shape[0], bool)
+    T = markers.shape[0]
+    valid = valid & np.all(np.isfinite(markers.reshape(T, -1)), axis=1) & np.all(np.isfinite(pose), axis=1)
+    audio, sr = load_audio(data_dir / f"{uid}.flac", target_rate=SAMPLE_RATE)
+    times = np.arange(T) / fps
+    feats = acoustic_features(audio, sr, times, window_s=WINDOW_S, order=LPC_ORDER)
+    f0 = extract_f0(audio, sr, times, fmin=F0_RANGE[0], fmax=F0_RANGE[1])
+    return Utterance(uid, feats, f0, markers, pose, valid), names, fps
+
+
+def load_dataset(data_dir, ids=None, *, progress: bool = True) -> Dataset:
+    """Features + targets for ``ids`` (default: all in the manifest)."""
+    from tqdm import tqdm
+
+    ids = list_ids(data_dir) if ids is None else list(ids)
+    utts, names, fps = [], None, None
+    for uid in tqdm(ids, desc="features", unit="utt", disable=not progress, leave=False):
+        u, n, f = load_utterance(data_dir, uid)
+        if names is None:
+            names, fps = n, f
+        elif n != names or f != fps:
+            raise AvstimError(f"{Path(data_dir) / (uid + '.npz')}: marker layout/fps differs from the first "
+                              "utterance; one folder must hold one speaker's layout")
+        utts.append(u)
+    return Dataset(utts, names, fps, {"data_dir": str(data_dir)})
+
+
+def fit_pca(ds: Dataset, n_components: int = N_COMPONENTS) -> FacePCA:
+    cm = np.concatenate([u.centred_markers[u.valid] for u in ds.utterances])
+    gmean = np.concatenate([u.markers[u.valid] for u in ds.utterances]).mean(axis=0)
+    return FacePCA(n_components=n_components).fit(cm + gmean)
+
+
+def face_targets(ds: Dataset, pca: FacePCA) -> list[np.ndarray]:
+    """Per utterance (T, K) PCs of the centred markers (+ PCA mean); NaN on invalid frames."""
+    return [pca.transform(u.centred_markers + pca.mean_) for u in ds.utterances]
+
+
+def train_models(ds: Dataset, *, face_methods=FACE_METHODS, head_methods=HEAD_METHODS) -> dict:
+    """Fit the PCA, every face method and every head method on ``ds``."""
+    pca = fit_pca(ds)
+    y = face_targets(ds, pca)
+    X = [u.features for u in ds.utterances]
+    models = {"pca": pca, "face": {}, "head": {}}
+    for m in face_methods:
+        log.info("training face method %s on %d utterances", m, len(X))
+        models["face"][m] = make_face_estimator(m).fit(X, y)
+    H = [u.head_inputs for u in ds.utterances]
+    P = [u.centred_pose for u in ds.utterances]
+    for m in head_methods:
+        log.info("training head method %s", m)
+        models["head"][m] = make_head_estimator(m).fit(H, P)
+    return models
+
+
+def train_all(data_dir, out_dir, *, holdout: float = 0.0, face_methods=FACE_METHODS,
+              head_methods=HEAD_METHODS, progress: bool = True) -> dict[str, Path]:
+    """Train every shipped model on ``data_dir`` and write them to ``out_dir``.
+
+    ``holdout`` > 0 leaves out the last fraction of the sha1-sorted ids (see
+    :func:`split_ids`); the default 0 trains on all utterances.  Returns name -> path.
+    """
+    ids = list_ids(data_dir)
+    train_ids, _ = split_ids(ids, holdout)
+    ds = load_dataset(data_dir, train_ids, progress=progress)
+    models = train_models(ds, face_methods=face_methods, head_methods=head_methods)
+    meta = {**feature_meta(), "fps": ds.fps, "n_utterances": len(ds.utterances),
+            "marker_names": list(ds.marker_names), "data": Path(data_dir).name, "holdout": holdout}
+    out = {"pca": save_model(models["pca"], pca_path(out_dir), meta=meta)}
+    for m, est in models["face"].items():
+        out[f"face_{m}"] = save_model(est, face_model_path(m, out_dir), meta={**meta, "method": m})
+    for m, est in models["head"].items():
+        out[f"head_{m}"] = save_model(est, head_model_path(m, out_dir), meta={**meta, "method": m})
+    return out
+
+
+def _pooled_r(pairs) -> float:
+    """Pearson r of concatenated (measured, predicted) arrays, each already centred."""
+    a = np.concatenate([p[0].ravel() for p in pairs])
+    b = np.concatenate([p[1].ravel() for p in pairs])
+    den = np.sqrt(np.sum(a * a) * np.sum(b * b))
+    return float(np.sum(a * b) / den) if den > 0 else float("nan")
+
+
+def _centre(x: np.ndarray) -> np.ndarray:
+    return x - x.mean(axis=0)
+
+
+def score_models(ds: Dataset, models: dict) -> dict:
+    """Scores of fitted ``models`` (as from :func:`train_models`) on ``ds``."""
+    pca = models["pca"]
+    names = ds.marker_names
+    region_idx = {r: [i for i, n in enumerate(names) if n.startswith(pre)] for r, pre in REGIONS.items()}
+    out = {"default": DEFAULT_FACE_METHOD, "n_utterances": len(ds.utterances), "methods": {},
+           "head_default": DEFAULT_HEAD_METHOD, "head": {}}
+    y = face_targets(ds, pca)
+    for m, est in models["face"].items():
+        all_pairs, reg_pairs, pc_pairs = [], {r: [] for r in REGIONS}, []
+        for u, yt in zip(ds.utterances, y):
+            v = u.valid
+            if v.sum() < 2:
+                continue
+            pred_pc = est.predict(u.features)
+            pred_m = pca.inverse_transform(pred_pc)[v]
+            meas_m = u.markers[v]
+            cm, cp = _centre(meas_m), _centre(pred_m)
+            all_pairs.append((cm, cp))
+            for r, idx in region_idx.items():
+                if idx:
+                    reg_pairs[r].append((cm[:, idx], cp[:, idx]))
+            pc_pairs.append((_centre(yt[v]), _centre(pred_pc[v])))
+        K = pca.components_.shape[0]
+        out["methods"][m] = {
+            "r_T": _pooled_r(all_pairs),
+            "r_regions": {r: _pooled_r(p) if p else float("nan") for r, p in reg_pairs.items()},
+            "r_pc": [_pooled_r([(a[:, k], b[:, k]) for a, b in pc_pairs]) for k in range(K)],
+        }
+    for m, est in models["head"].items():
+        pairs = []
+        for u in ds.utterances:
+            v = u.valid
+            if v.sum() < 2:
+                continue
+            pred = est.predict(u.head_inputs)[v]
+            pairs.append((_centre(u.head_pose[v]), _centre(pred)))
+        out["head"][m] = {"r_head": [_pooled_r([(a[:, k], b[:, k]) for a, b in pairs]) for k in range(6)]}
+    return out
+
+
+def evaluate(data_dir, *, models_dir=None, holdout: float = 0.2, face_methods=FACE_METHODS,
+             head_methods=HEAD_METHODS, progress: bool = True) -> dict:
+    """Held-out scores.
+
+    Without ``models_dir``: train on the first ``1 - holdout`` of the sha1-sorted ids of
+    ``data_dir`` and score on the rest.  With ``models_dir``: score the stored models
+    on every utterance of ``data_dir`` (e.g. a held-out folder).  Returns
+    ``{"default", "n_utterances", "methods": {m: {"r_T", "r_regions", "r_pc"}},
+    "head_default", "head": {m: {"r_head"}}, "split"}``.
+    """
+    ids = list_ids(data_dir)
+    if models_dir is None:
+        if not 0 < holdout < 1:
+            raise AvstimError(f"evaluate: holdout={holdout} must be in (0, 1) when no --models folder is given")
+        train_ids, test_ids = split_ids(ids, holdout)
+        ds = load_dataset(data_dir, progress=progress)
+        models = train_models(ds.subset(train_ids), face_methods=face_methods, head_methods=head_methods)
+        res = score_models(ds.subset(test_ids), models)
+        res["split"] = (f"ids sorted by sha1 hex; trained on first {len(train_ids)}, "
+                        f"tested on last {len(test_ids)} ({holdout:.0%})")
+    else:
+        models = {"pca": load_model(pca_path(models_dir)),
+                  "face": {m: load_model(face_model_path(m, models_dir)) for m in face_methods},
+                  "head": {m: load_model(head_model_path(m, models_dir)) for m in head_methods}}
+        ds = load_dataset(data_dir, ids, progress=progress)
+        res = score_models(ds, models)
+        res["split"] = f"stored models from {models_dir} scored on all {len(ids)} utterances"
+    return res
