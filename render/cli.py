@@ -130,22 +130,6 @@ def cmd_doctor(args) -> int:
     return 0
 
 
-# ---------------------------------------------------------------------------- scans
-def cmd_scans_build(args) -> int:
-    from scans.default_face import build_makehuman, default_face_path
-
-    out = Path(args.out) if args.out else default_face_path()
-    face = build_makehuman(out)
-    print(f"wrote {out}: {len(face.vertices)} vertices, {face.n_modes} modes")
-    return 0
-
-
-# ---------------------------------------------------------------------------- farm
-def cmd_farm_run(args) -> int:
-    raise AvstimError("'avstim farm run' is not implemented yet (issue: farm); render stimuli one by one "
-                      "with 'avstim render' meanwhile")
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="avstim", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
@@ -191,17 +175,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     register_estimate(sub)
 
-    s = sub.add_parser("scans", help="face models from scans / templates")
-    ssub = s.add_subparsers(dest="scans_command", required=True, metavar="SUBCOMMAND")
-    sb = ssub.add_parser("build", help="build the default MakeHuman face model")
-    sb.add_argument("--out", help="face model .npz (default: the cache)")
-    sb.set_defaults(func=cmd_scans_build)
+    from render.farm.cli import register as register_farm
+    from scans.cli import register as register_scans
 
-    f = sub.add_parser("farm", help="batch stimulus jobs on Dask")
-    fsub = f.add_subparsers(dest="farm_command", required=True, metavar="SUBCOMMAND")
-    fr = fsub.add_parser("run", help="run a job file")
-    fr.add_argument("job")
-    fr.set_defaults(func=cmd_farm_run)
+    register_scans(sub)
+    register_farm(sub)
     return p
 
 

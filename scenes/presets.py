@@ -155,7 +155,7 @@ def mitsuba_dict(spec: dict, shapes: dict, *, mi) -> dict:
             "to_world": T().look_at(origin=origin.tolist(), target=list(cam["target"]), up=[0, 1, 0]),
             "sampler": sampler,
             "film": {"type": "hdrfilm", "width": int(spec["width"]), "height": int(spec["height"]),
-                     "rfilter": {"type": "gaussian"}, "pixel_format": "rgb"},
+                     "rfilter": {"type": "box"}, "pixel_format": "rgb"},
         },
         "environment": {"type": "constant", "radiance": {"type": "rgb", "value": [float(spec["environment"])] * 3}},
     }

@@ -1,0 +1,1 @@
+"""Batch stimulus jobs on Dask (see issue: farm)."""
