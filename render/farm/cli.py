@@ -1,19 +1,79 @@
-"""``avstim farm ...``: experiment stimulus sets as batch jobs."""
+"""``avstim farm ...``: experiment stimulus sets as batch jobs on Dask (see docs/jobs.md).
+
+``avstim farm run JOB.toml``   render (or resume) a job; ``--scheduler tcp://HOST:PORT`` to
+                               use a running Dask cluster, ``--slurm`` for SLURM workers
+``avstim farm check JOB.toml`` validate a job file and list what it would make
+"""
 
 from __future__ import annotations
+
+import sys
 
 from render.errors import AvstimError
 
 
+def _progress_printer(quiet: bool):
+    def on_event(kind, info):
+        if kind == "start" and not quiet:
+            print(f"avstim farm: {info['cluster']}; Dask dashboard: {info['dashboard']}", file=sys.stderr)
+    return on_event
+
+
 def cmd_run(args) -> int:
-    raise AvstimError("'avstim farm run' is not implemented yet; render stimuli one by one with "
-                      "'avstim render' meanwhile")
+    from render.farm.runner import run_job, write_summary
+
+    slurm_options = {"queue": args.slurm_queue, "account": args.slurm_account, "memory": args.slurm_memory,
+                     "walltime": args.slurm_walltime}
+    summary = run_job(args.job, scheduler=args.scheduler, workers=args.workers, slurm=args.slurm,
+                      slurm_options=slurm_options, chunk_frames=args.chunk_frames, progress=not args.quiet,
+                      on_event=_progress_printer(args.quiet))
+    if args.json:
+        write_summary(args.json, summary)
+    fps = summary["rendered_frames"] / summary["seconds"] if summary["seconds"] > 0 else 0.0
+    print(f"avstim farm: {summary['stimuli']} stimuli; frames rendered {summary['rendered_frames']}, "
+          f"skipped {summary['skipped_frames']} (verified); retried {summary['retried']}; failed {summary['failed']}; "
+          f"{summary['seconds']:.1f} s ({fps:.2f} frames/s)")
+    if summary["failed"]:
+        print(f"avstim: error: {summary['failed']} stimuli failed ({', '.join(summary['failed_stimuli'][:5])}); "
+              "see the log above, fix the cause and run the job again (finished work is kept)", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_check(args) -> int:
+    from render.farm.spec import load_job
+
+    job = load_job(args.job)
+    units = {(c.stimulus, c.head) for c in job.conditions}
+    print(f"{job.path}: OK: {len(job.stimuli)} utterances, {len(job.conditions)} stimuli "
+          f"({' x '.join(f'{k} {len(v)}' for k, v in job.axes.items()) or 'no condition axes'}), "
+          f"{len(units)} videos to render; output {job.out}")
+    for c in job.conditions:
+        print(f"  {c.id}")
+    return 0
 
 
 def register(subparsers):
     f = subparsers.add_parser("farm", help="batch stimulus jobs on Dask")
     sub = f.add_subparsers(dest="farm_command", required=True, metavar="SUBCOMMAND")
-    r = sub.add_parser("run", help="run a job file")
-    r.add_argument("job", help="job .toml")
+    r = sub.add_parser("run", help="run (or resume) a job file")
+    r.add_argument("job", help="job .toml (see docs/jobs.md)")
+    r.add_argument("--workers", type=int, help="worker processes (local cluster: default min(2, cores); "
+                   "--slurm: SLURM jobs, default 2)")
+    r.add_argument("--scheduler", help="address of a running Dask scheduler, e.g. tcp://HOST:8786")
+    r.add_argument("--slurm", action="store_true", help="start workers as SLURM jobs (needs dask-jobqueue)")
+    r.add_argument("--slurm-queue", help="SLURM partition")
+    r.add_argument("--slurm-account", help="SLURM account")
+    r.add_argument("--slurm-memory", default="4GB", help="memory per SLURM worker (default 4GB)")
+    r.add_argument("--slurm-walltime", default="01:00:00", help="walltime per SLURM worker (default 01:00:00)")
+    r.add_argument("--chunk-frames", type=int, help="frames per task (default: [job] chunk_frames, 8)")
+    r.add_argument("--json", metavar="SUMMARY", help="also write the summary as JSON to this file")
+    r.add_argument("--quiet", action="store_true", help="no progress bars")
     r.set_defaults(func=cmd_run)
+    c = sub.add_parser("check", help="validate a job file and list its stimuli")
+    c.add_argument("job", help="job .toml")
+    c.set_defaults(func=cmd_check)
     return f
+
+
+__all__ = ["register", "cmd_run", "cmd_check", "AvstimError"]

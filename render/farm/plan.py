@@ -1,0 +1,296 @@
+"""From a validated job to the work: video *units* (frames to render) and stimuli (muxes).
+
+The frames of a stimulus depend only on its utterance and its head condition, so the
+stimuli of one utterance that differ in SNR, noise, offset or dubbed audio share one
+unit: ``<stimulus>_head-<head>``.  Each unit's frame ``i`` is rendered with the seed
+``render.frames.frame_seed(unit_id, i)``.  Everything here runs in the driver and is
+deterministic; hashes of the inputs let a rerun tell what is still valid.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from render.errors import AvstimError
+from render.farm import conditions as cond
+from render.farm.spec import Job, Stimulus, _slug, noise_path
+
+log = logging.getLogger(__name__)
+
+PLAN_FORMAT = "avstim-farm/1"
+
+
+def sha256_bytes(*parts) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        if isinstance(p, np.ndarray):
+            h.update(str(p.dtype).encode() + str(p.shape).encode())
+            h.update(np.ascontiguousarray(p).tobytes())
+        elif isinstance(p, bytes):
+            h.update(p)
+        else:
+            h.update(json.dumps(p, sort_keys=True, default=str).encode())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+@dataclass
+class Unit:
+    """The frames of one (utterance, head condition)."""
+
+    id: str
+    stimulus: str
+    head: str
+    weights: np.ndarray  # (T, K)
+    poses: np.ndarray  # (T, 6)
+    inputs_sha256: str = ""
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.weights.shape[0])
+
+
+@dataclass
+class StimPlan:
+    """One output stimulus: a unit's frames + its condition's audio."""
+
+    id: str
+    condition: dict
+    stimulus: str
+    unit: str
+    audio: np.ndarray  # (n,) float64 in [-1, 1]
+    sample_rate: int
+    n_frames: int
+    words: list = field(default_factory=list)  # words heard (after dub and offset)
+    video_words: list = field(default_factory=list)
+    gain_db: float = 0.0
+    audio_sha256: str = ""
+
+
+@dataclass
+class Plan:
+    job: Job
+    spec: dict
+    face_path: Path
+    face_sha256: str
+    white: float
+    units: dict  # id -> Unit
+    stimuli: list  # StimPlan
+
+
+@dataclass
+class _Utterance:
+    st: Stimulus
+    audio: np.ndarray
+    sr: int
+    n_frames: int
+    track: object = None
+    words: list = field(default_factory=list)
+    f0_head: np.ndarray | None = None
+    methods: dict = field(default_factory=dict)
+
+
+def _excerpt(st: Stimulus, fps: float) -> tuple[np.ndarray, int]:
+    from estimation.audio import load_audio
+
+    audio, sr = load_audio(st.audio)
+    a = int(round(st.start_s * sr))
+    b = len(audio) if st.end_s is None else int(round(st.end_s * sr))
+    if a >= len(audio):
+        raise AvstimError(f"{st.audio}: start_s = {st.start_s} is past the end of the audio "
+                          f"({len(audio) / sr:.3f} s); lower start_s in [[stimulus]] '{st.id}'")
+    audio = audio[a:min(b, len(audio))]
+    if int(round(fps * len(audio) / sr)) < 1:
+        raise AvstimError(f"{st.audio}: the excerpt of [[stimulus]] '{st.id}' is shorter than one frame; "
+                          "widen start_s/end_s")
+    return audio, sr
+
+
+def _measured_track(st: Stimulus, fps: float):
+    """A FaceTrack from a FaceTrack .npz or a GRID motion .npz (markers projected on the
+    shipped face PCA; invalid (NaN) frames interpolated)."""
+    from estimation.models import load_pca
+    from estimation.track import FaceTrack
+
+    with np.load(st.track, allow_pickle=False) as z:
+        files = set(z.files)
+        if "pca_basis" in files:
+            track = FaceTrack.load(st.track)
+        elif {"markers", "head_pose", "marker_names", "fps"} <= files:
+            markers = np.asarray(z["markers"], dtype=np.float64)
+            pose = np.asarray(z["head_pose"], dtype=np.float64)
+            names = tuple(z["marker_names"].tolist())
+            rate = float(z["fps"])
+            pca = load_pca()
+            markers = _interp_nan(markers.reshape(len(markers), -1)).reshape(markers.shape)
+            pose = _interp_nan(pose)
+            track = FaceTrack(fps=rate, face_pcs=pca.transform(markers), head_pose=pose, pca_mean=pca.mean_,
+                              pca_basis=pca.components_, marker_names=names, source=f"measured: {st.track}")
+        else:
+            raise AvstimError(f"{st.track}: neither a FaceTrack (.npz with pca_basis) nor a GRID motion file "
+                              "(markers, head_pose); pass one of those as track")
+    if abs(track.fps - fps) > 1e-9:
+        raise AvstimError(f"{st.track}: the track is at {track.fps:g} fps but the job renders at {fps:g}; "
+                          f"set [job] fps = {track.fps:g}")
+    return track
+
+
+def _interp_nan(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=np.float64)
+    t = np.arange(len(a))
+    for j in range(a.shape[1]):
+        ok = np.isfinite(a[:, j])
+        if not ok.any():
+            raise AvstimError("the measured track has no valid frame; pick another utterance")
+        if not ok.all():
+            a[:, j] = np.interp(t, t[ok], a[ok, j])
+    return a
+
+
+def _utterance(st: Stimulus, fps: float, methods: dict) -> _Utterance:
+    from estimation.pipeline import estimate_track
+
+    audio, sr = _excerpt(st, fps)
+    n = int(round(fps * len(audio) / sr))
+    u = _Utterance(st=st, audio=audio, sr=sr, n_frames=n, methods=methods)
+    if st.motion == "audio":
+        u.track = estimate_track(audio, sr, fps=fps, n_frames=n, source=str(st.audio), **methods)
+        u.f0_head = u.track.head_pose
+    elif st.motion == "measured":
+        track = _measured_track(st, fps)
+        f = int(round(st.start_s * fps))
+        if track.n_frames < f + n:
+            raise AvstimError(f"{st.track}: the track has {track.n_frames} frames but [[stimulus]] '{st.id}' needs "
+                              f"frames {f}..{f + n - 1}; use the track of the same recording")
+        from estimation.track import FaceTrack
+
+        u.track = FaceTrack(fps=track.fps, face_pcs=track.face_pcs[f:f + n], head_pose=track.head_pose[f:f + n],
+                            pca_mean=track.pca_mean, pca_basis=track.pca_basis, marker_names=track.marker_names,
+                            source=track.source)
+    else:  # emg
+        try:
+            from estimation.emg.pipeline import estimate_track_from_emg  # type: ignore[import-not-found]
+        except ImportError:
+            raise AvstimError(f"[[stimulus]] '{st.id}': motion = \"emg\" needs estimation.emg.pipeline."
+                              "estimate_track_from_emg, which this installation lacks; use motion = \"audio\" "
+                              "or \"measured\"") from None
+        u.track = estimate_track_from_emg(st.emg, fps=fps, n_frames=n)
+    if st.alignment is not None:
+        u.words = cond.shift_words(cond.load_words(st.alignment), -st.start_s, len(audio) / sr)
+    return u
+
+
+def _f0_head(u: _Utterance, fps: float) -> np.ndarray:
+    if u.f0_head is None:
+        from estimation.pipeline import estimate_track
+
+        u.f0_head = estimate_track(u.audio, u.sr, fps=fps, n_frames=u.n_frames, **u.methods).head_pose
+    return u.f0_head
+
+
+def _own_head(u: _Utterance, fps: float) -> np.ndarray:
+    return u.track.head_pose if u.st.motion == "measured" else _f0_head(u, fps)
+
+
+def _align_point(u: _Utterance, how: str) -> float:
+    if how == "start":
+        return 0.0
+    if how == "onset":
+        words = cond.spoken(u.words)
+        return words[0][1] if words else cond.speech_onset(u.audio, u.sr)
+    k = int(re.fullmatch(r"word:(\d+)", how).group(1))
+    words = cond.spoken(u.words)
+    if len(words) < k:
+        raise AvstimError(f"[[stimulus]] '{u.st.id}': audio_align = \"{how}\" but its alignment has only "
+                          f"{len(words)} words in the excerpt; use a smaller N or \"onset\"")
+    return words[k - 1][1]
+
+
+def build(job: Job, *, face=None) -> Plan:
+    """All units and stimuli of ``job`` (audio mixed, motion estimated)."""
+    from render.stimulus import mode_weights
+    from scans.facemodel import FaceModel
+    from scenes import presets
+
+    spec = presets.get(job.scene, width=job.width, height=job.height, spp=job.spp, fps=job.fps)
+    if job.face is None:
+        from scans.default_face import default_face_path, load_default_face
+
+        face_model = face if face is not None else load_default_face()
+        face_path = default_face_path()
+    else:
+        face_model = FaceModel.load(job.face)
+        face_path = job.face
+    face_sha = sha256_file(face_path)
+    white = float(presets.reference_white(spec).mean())
+    methods = {"face_method": job.face_method, "head_method": job.head_method}
+    utts = {st.id: _utterance(st, job.fps, methods) for st in job.stimuli}
+    weights = {sid: mode_weights(u.track, face_model)[:u.n_frames] for sid, u in utts.items()}
+    common = {"format": PLAN_FORMAT, "scene": spec, "face_sha256": face_sha, "fps": job.fps}
+    units: dict[str, Unit] = {}
+    stims: list[StimPlan] = []
+    for c in job.conditions:
+        u = utts[c.stimulus]
+        uid = f"{c.stimulus}_head-{_slug(c.head)}"
+        if uid not in units:
+            if c.head.startswith("other:"):
+                poses = cond.head_motion("other", _own_head(u, job.fps), _own_head(utts[c.head[6:]], job.fps))
+            elif c.head == "from_f0":
+                poses = cond.head_motion("from_f0", _f0_head(u, job.fps))
+            else:
+                poses = cond.head_motion(c.head, _own_head(u, job.fps))
+            unit = Unit(id=uid, stimulus=c.stimulus, head=c.head, weights=np.asarray(weights[c.stimulus]),
+                        poses=poses)
+            unit.inputs_sha256 = sha256_bytes(common, uid, unit.weights, unit.poses)
+            units[uid] = unit
+        stims.append(_stimulus_audio(job, c, u, utts, uid))
+    return Plan(job=job, spec=spec, face_path=face_path, face_sha256=face_sha, white=white, units=units,
+                stimuli=stims)
+
+
+def _stimulus_audio(job: Job, c, u: _Utterance, utts: dict, uid: str) -> StimPlan:
+    n, sr = len(u.audio), u.sr
+    duration = n / sr
+    if c.audio_from in ("self", c.stimulus):
+        speech, words = u.audio.copy(), list(u.words)
+    else:
+        d = utts[c.audio_from]
+        src = d.audio
+        if d.sr != sr:
+            from estimation.audio import resample
+
+            src = resample(src, d.sr, sr)
+        shift_s = _align_point(u, job.audio_align) - _align_point(d, job.audio_align)
+        speech = cond.place(src, n, int(round(shift_s * sr)))
+        words = cond.shift_words(d.words, shift_s, duration)
+    off = int(round(c.av_offset_ms * 1e-3 * sr))
+    speech = cond.place(speech, n, off)
+    words = cond.shift_words(words, off / sr, duration)
+    gain = 0.0
+    if not math.isinf(c.snr_db):
+        kind = c.noise if c.noise in ("white", "speech-shaped") else "file"
+        rng = cond.rng_for(job.seed, c.id, "noise")
+        noise = cond.make_noise(kind, n, sr, rng, speech=speech, path=noise_path(job, c.noise))
+        speech, gain = cond.mix_at_snr(speech, noise, c.snr_db)
+    else:
+        speech, gain = cond.mix_at_snr(speech, None, c.snr_db)
+    s = StimPlan(id=c.id, condition=c.values(), stimulus=c.stimulus, unit=uid, audio=speech, sample_rate=sr,
+                 n_frames=u.n_frames, words=cond.spoken(words), video_words=cond.spoken(u.words), gain_db=gain)
+    s.audio_sha256 = sha256_bytes(speech, sr)
+    return s

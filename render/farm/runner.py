@@ -1,0 +1,407 @@
+"""Run a job on Dask: frame chunks, then one mux per stimulus, with a manifest to resume.
+
+Layout of ``[job] out``::
+
+    manifest.jsonl              finished frames and stimuli, sha256 each
+    frames/<unit>/000000.exr    linear frames (lossless, one file each)
+    stimuli/<id>.mp4, .json     the stimuli and their sidecars (``avstim verify`` reads them)
+    stimuli.csv, stimuli.json   the stimulus list (PsychoPy conditions file)
+
+A rerun reads the manifest, re-hashes the files it lists and renders only the frames that
+are missing, changed or made from other inputs; a stimulus is muxed again only if its
+video, sidecar or inputs (frames' sha256, audio, settings) changed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import fcntl
+import io
+import json
+import logging
+import math
+import os
+import tempfile
+import time
+import uuid
+import warnings
+from pathlib import Path
+
+from render.errors import AvstimError
+from render.farm import plan as planmod
+from render.farm.manifest import Manifest
+from render.farm.spec import load_job
+
+log = logging.getLogger(__name__)
+
+SUMMARY_KEYS = ("stimuli", "rendered_frames", "skipped_frames", "retried", "failed", "seconds")
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=path.suffix, dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_summary(path, summary: dict) -> None:
+    _atomic_write(Path(path), json.dumps({k: summary[k] for k in SUMMARY_KEYS}, indent=1) + "\n")
+
+
+def _clean_temp(out: Path) -> int:
+    n = 0
+    for p in out.rglob(".tmp-*"):
+        with contextlib.suppress(OSError):
+            if p.is_dir():
+                import shutil
+
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+            n += 1
+    return n
+
+
+@contextlib.contextmanager
+def _lock(out: Path):
+    out.mkdir(parents=True, exist_ok=True)
+    f = open(out / ".lock", "w")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.close()
+        raise AvstimError(f"{out}: another 'avstim farm run' is using this output folder; wait for it to "
+                          "finish or stop it") from None
+    try:
+        yield
+    finally:
+        fcntl.flock(f, fcntl.LOCK_UN)
+        f.close()
+
+
+@contextlib.contextmanager
+def open_client(*, scheduler: str | None = None, workers: int | None = None, slurm: bool = False,
+                slurm_options: dict | None = None, threads: int = 1):
+    """A ``distributed.Client``: an in-process LocalCluster (default), an existing
+    scheduler, or SLURM workers via dask-jobqueue.  Yields (client, description)."""
+    from distributed import Client, LocalCluster
+
+    if logging.getLogger().getEffectiveLevel() > logging.INFO:
+        logging.getLogger("distributed").setLevel(logging.WARNING)
+    env = {"AVSTIM_THREADS": str(threads), "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+           "MKL_NUM_THREADS": "1"}
+    if scheduler and slurm:
+        raise AvstimError("--scheduler and --slurm exclude each other; pass one of them")
+    if scheduler:
+        try:
+            client = Client(scheduler, timeout="20s")
+        except (OSError, TimeoutError) as exc:
+            raise AvstimError(f"--scheduler {scheduler}: cannot connect ({exc.__class__.__name__}: {exc}); "
+                              "start one with 'dask scheduler' or leave --scheduler out for a local cluster") from None
+        try:
+            yield client, f"scheduler {scheduler}"
+        finally:
+            client.close()
+        return
+    if slurm:
+        SLURMCluster = _slurm_cluster_class()
+        o = dict(slurm_options or {})
+        cluster = SLURMCluster(cores=1, processes=1, memory=o.get("memory", "4GB"),
+                               walltime=o.get("walltime", "01:00:00"), queue=o.get("queue"),
+                               account=o.get("account"),
+                               job_script_prologue=[f"export {k}={v}" for k, v in env.items()])
+        cluster.scale(jobs=workers or 2)
+        desc = f"SLURM ({workers or 2} jobs)"
+    else:
+        n = workers or max(1, min(2, os.cpu_count() or 1))
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, env=env,
+                               dashboard_address=":0", silence_logs=logging.ERROR)
+        desc = f"local cluster ({n} worker processes x 1 thread)"
+    client = Client(cluster)
+    try:
+        yield client, desc
+    finally:
+        client.close()
+        cluster.close()
+
+
+def _slurm_cluster_class():
+    try:
+        from dask_jobqueue import SLURMCluster
+    except ImportError:
+        raise AvstimError("--slurm needs the optional package dask-jobqueue, which is not installed; "
+                          "'pip install dask-jobqueue' or use --scheduler tcp://HOST:PORT") from None
+    return SLURMCluster
+
+
+def dashboard(client) -> str:
+    try:
+        link = str(client.dashboard_link)
+    except Exception:  # noqa: BLE001 - no dashboard configured
+        return "none"
+    try:
+        import bokeh  # noqa: F401
+    except ImportError:
+        return f"{link} (install bokeh for its plots)"
+    return link
+
+
+def _chunks(frames: list[int], size: int) -> list[list[int]]:
+    return [frames[i:i + size] for i in range(0, len(frames), size)]
+
+
+def run_job(job_path, *, scheduler: str | None = None, workers: int | None = None, slurm: bool = False,
+            slurm_options: dict | None = None, chunk_frames: int | None = None, progress: bool = False,
+            client=None, on_event=None) -> dict:
+    """Run (or resume) a job; returns the summary dict (keys :data:`SUMMARY_KEYS` and more).
+
+    client : an existing ``distributed.Client`` to use instead of starting a cluster.
+    on_event : ``callable(kind, info)`` called in the driver after each manifest entry
+        (kind 'frames' or 'stimulus') — for progress displays and tests.
+    """
+    t0 = time.perf_counter()
+    job = load_job(job_path)
+    if slurm and scheduler:
+        raise AvstimError("--scheduler and --slurm exclude each other; pass one of them")
+    if slurm:
+        _slurm_cluster_class()
+    if chunk_frames is not None and chunk_frames < 1:
+        raise AvstimError(f"--chunk-frames {chunk_frames}: must be a positive integer")
+    chunk = chunk_frames or job.chunk_frames
+    plan = planmod.build(job)  # everything is checked before the first write
+    with _lock(job.out):
+        n_tmp = _clean_temp(job.out)
+        if n_tmp:
+            log.info("removed %d temporary file(s) left by an interrupted run", n_tmp)
+        manifest = Manifest(job.out / "manifest.jsonl")
+        try:
+            if client is not None:
+                return _execute(job, plan, manifest, client, "given client", chunk, progress, on_event, t0)
+            with open_client(scheduler=scheduler, workers=workers, slurm=slurm, slurm_options=slurm_options) as (c, d):
+                return _execute(job, plan, manifest, c, d, chunk, progress, on_event, t0)
+        finally:
+            manifest.close()
+
+
+def _execute(job, plan, manifest, client, desc, chunk, progress, on_event, t0) -> dict:
+    from distributed import as_completed
+    from tqdm import tqdm
+
+    from render.farm import worker as W
+
+    out = job.out
+    event = on_event or (lambda kind, info: None)
+    try:
+        client.register_plugin(W.ThreadsPlugin(1))
+    except Exception as exc:  # noqa: BLE001 - an external cluster may refuse plugins
+        log.warning("could not register the worker thread plugin (%s); set AVSTIM_THREADS=1 on the workers", exc)
+    counting = True
+    try:
+        with warnings.catch_warnings():  # a previous run's counter on the same scheduler is replaced
+            warnings.simplefilter("ignore", UserWarning)
+            client.register_plugin(W.AttemptCounter())
+    except Exception as exc:  # noqa: BLE001
+        counting = False
+        log.warning("could not register the attempt counter on the scheduler (%s); 'retried' will be 0", exc)
+    link = dashboard(client)
+    log.info("running on %s; dashboard %s", desc, link)
+    event("start", {"cluster": desc, "dashboard": link})
+
+    run = uuid.uuid4().hex[:8]
+    frame_sha: dict[str, dict[int, str]] = {u: {} for u in plan.units}
+    variants: dict[str, set] = {u: set() for u in plan.units}
+    todo: dict[str, list[int]] = {}
+    skipped = 0
+    for uid, unit in plan.units.items():
+        miss = []
+        for i in range(unit.n_frames):
+            sha = manifest.frame_ok(out, uid, i, unit.inputs_sha256)
+            if sha is None:
+                miss.append(i)
+            else:
+                frame_sha[uid][i] = sha
+                variants[uid].add(manifest.records[("frame", uid, i)].get("variant"))
+        skipped += unit.n_frames - len(miss)
+        todo[uid] = miss
+    n_render = sum(len(v) for v in todo.values())
+    log.info("%d units, %d frames to render, %d verified frames skipped, %d stimuli",
+             len(plan.units), n_render, skipped, len(plan.stimuli))
+    bar_f = tqdm(total=n_render, desc="frames", unit="frame", disable=not progress, position=0)
+    bar_s = tqdm(total=len(plan.stimuli), desc="stimuli", unit="stim", disable=not progress, position=1)
+
+    common = {"face_path": str(plan.face_path), "face_sha256": plan.face_sha256, "scene": plan.spec,
+              "fps": job.fps, "threads": 1}
+    futures = {}
+    t_submit = time.perf_counter()
+    t_frames_done = t_submit
+    ac = as_completed()
+    order = {uid: k for k, uid in enumerate(plan.units)}
+    submit_kw = {"pure": False, "retries": 1}
+    if job.resources:
+        submit_kw["resources"] = dict(job.resources)
+    for uid, miss in todo.items():
+        unit = plan.units[uid]
+        for ch in _chunks(miss, chunk):
+            task = dict(common, unit=uid, frames=ch, weights=unit.weights[ch], poses=unit.poses[ch],
+                        frames_dir=str(out / "frames" / uid), inputs_sha256=unit.inputs_sha256)
+            f = client.submit(W.render_chunk, task, key=f"avstim-frames-{run}-{uid}-{ch[0]:06d}",
+                              priority=-order[uid], **submit_kw)
+            futures[f.key] = ("frames", uid, ch)
+            ac.add(f)
+
+    by_unit: dict[str, list] = {}
+    for s in plan.stimuli:
+        by_unit.setdefault(s.unit, []).append(s)
+    done_stims: dict[str, dict] = {}
+    failed_units: set[str] = set()
+    failed_stims: set[str] = set()
+    rendered = 0
+    loads = 0
+    timings = []
+
+    def stim_inputs(s, meta):
+        u = plan.units[s.unit]
+        shas = [frame_sha[s.unit][i] for i in range(u.n_frames)]
+        return planmod.sha256_bytes(u.inputs_sha256, shas, s.audio_sha256, job.video_preset, job.display,
+                                    plan.white, meta)
+
+    from render.video import PRESETS as VIDEO_PRESETS
+
+    ext = VIDEO_PRESETS[job.video_preset].container
+
+    def unit_ready(uid):
+        for s in by_unit.get(uid, []):
+            meta = _sidecar_meta(job, plan, s, sorted(v for v in variants[uid] if v))
+            inputs = stim_inputs(s, meta)
+            rec = manifest.stimulus_ok(out, s.id, inputs)
+            if rec is not None:
+                done_stims[s.id] = rec
+                bar_s.update(1)
+                continue
+            u = plan.units[uid]
+            task = {"id": s.id, "frames": [(str(out / "frames" / uid / f"{i:06d}.exr"), frame_sha[uid][i])
+                                           for i in range(u.n_frames)],
+                    "audio": s.audio, "sample_rate": s.sample_rate, "fps": job.fps, "width": plan.spec["width"],
+                    "height": plan.spec["height"], "preset": job.video_preset, "display": job.display,
+                    "white": plan.white, "video": str(out / "stimuli" / f"{s.id}.{ext}"),
+                    "sidecar": str(out / "stimuli" / f"{s.id}.json"), "meta": meta}
+            f = client.submit(W.mux_stimulus, task, key=f"avstim-mux-{run}-{s.id}", priority=1, **submit_kw)
+            futures[f.key] = ("mux", s.id, inputs)
+            ac.add(f)
+
+    for uid, miss in todo.items():
+        if not miss:
+            unit_ready(uid)
+    remaining = {uid: len(m) for uid, m in todo.items()}
+    for f in ac:
+        kind, name, extra = futures.pop(f.key)
+        if f.status != "finished":
+            exc = f.exception()
+            log.error("%s task %s failed: %s: %s", kind, name, exc.__class__.__name__, exc)
+            if kind == "frames":
+                failed_units.add(name)
+                failed_stims.update(s.id for s in by_unit.get(name, []))
+            else:
+                failed_stims.add(name)
+            f.release()
+            continue
+        res = f.result()
+        f.release()
+        if kind == "frames":
+            for i, path, sha in res["frames"]:
+                manifest.add({"kind": "frame", "unit": name, "frame": i,
+                              "path": os.path.relpath(path, out), "sha256": sha,
+                              "inputs": plan.units[name].inputs_sha256, "variant": res["variant"],
+                              "threads": res["threads"]})
+                frame_sha[name][i] = sha
+            variants[name].add(res["variant"])
+            rendered += len(res["frames"])
+            loads += res["loads"]
+            timings.append({k: res[k] for k in ("pid", "t_load", "t_render", "t_write", "t_task")}
+                           | {"n": len(res["frames"])})
+            bar_f.update(len(res["frames"]))
+            t_frames_done = time.perf_counter()
+            event("frames", res)
+            remaining[name] -= len(extra)
+            if remaining[name] == 0 and name not in failed_units:
+                unit_ready(name)
+        else:
+            s = next(s for s in plan.stimuli if s.id == name)
+            rec = {"kind": "stimulus", "id": name, "path": f"stimuli/{name}.{ext}", "sha256": res["sha256"],
+                   "sidecar": f"stimuli/{name}.json", "sidecar_sha256": res["sidecar_sha256"], "inputs": extra,
+                   "frame_count": res["frames"]}
+            manifest.add(rec)
+            done_stims[name] = rec
+            bar_s.update(1)
+            event("stimulus", res | {"unit": s.unit})
+    bar_f.close()
+    bar_s.close()
+
+    retried = 0
+    if counting:
+        try:
+            starts = client.run_on_scheduler(W.attempts_on_scheduler)
+            retried = sum(n - 1 for k, n in starts.items() if f"-{run}-" in k and n > 1)
+        except Exception as exc:  # noqa: BLE001
+            log.warning("could not read the attempt counts from the scheduler (%s)", exc)
+    failed = len(failed_stims)
+    if failed == 0:
+        write_stimulus_list(job, plan, done_stims)
+    summary = {"stimuli": len(done_stims), "rendered_frames": rendered, "skipped_frames": skipped,
+               "retried": retried, "failed": failed, "seconds": round(time.perf_counter() - t0, 3),
+               "renderer_loads": loads, "cluster": desc, "dashboard": dashboard(client),
+               "failed_stimuli": sorted(failed_stims), "chunks": timings,
+               "frames_seconds": round(t_frames_done - t_submit, 3)}
+    return summary
+
+
+def _sidecar_meta(job, plan, s, variants) -> dict:
+    return {"format": "avstim-stimulus/1", "job": job.name, "id": s.id, "stimulus": s.stimulus, "unit": s.unit,
+            "conditions": _jsonable(s.condition), "audio_align": job.audio_align, "mix_gain_db": round(s.gain_db, 6),
+            "words": _words(s.words), "video_words": _words(s.video_words),
+            "scene": plan.spec, "face_sha256": plan.face_sha256, "resolution": [plan.spec["width"], plan.spec["height"]],
+            "spp": plan.spec["spp"], "video_preset": job.video_preset, "display": job.display, "variant": variants,
+            "threads": 1, "frames_dir": f"frames/{s.unit}",
+            "seeds": {"rule": "render.frames.frame_seed(unit, frame)", "unit": s.unit}}
+
+
+def _jsonable(values: dict) -> dict:
+    return {k: (str(v) if isinstance(v, float) and math.isinf(v) else v) for k, v in values.items()}
+
+
+def _words(words) -> list[dict]:
+    return [{"label": w, "onset_s": a, "offset_s": b} for w, a, b in words]
+
+
+def write_stimulus_list(job, plan, done: dict) -> None:
+    """``stimuli.csv`` (one row per stimulus, PsychoPy conditions file) and ``stimuli.json``."""
+    rows = []
+    for s in plan.stimuli:
+        rec = done[s.id]
+        duration = len(s.audio) / s.sample_rate
+        row = {"file": rec["path"], "id": s.id, "stimulus": s.stimulus, **_jsonable(s.condition),
+               "audio_align": job.audio_align, "duration_s": round(duration, 6), "frame_count": s.n_frames,
+               "fps": job.fps, "mix_gain_db": round(s.gain_db, 6), "sha256": rec["sha256"], "words": _words(s.words)}
+        rows.append(row)
+    n_words = max((len(r["words"]) for r in rows), default=0)
+    fields = [k for k in rows[0] if k != "words"] + ["n_words"]
+    for k in range(1, n_words + 1):
+        fields += [f"word{k}", f"word{k}_onset_s", f"word{k}_offset_s"]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        flat = {k: v for k, v in r.items() if k != "words"}
+        flat["n_words"] = len(r["words"])
+        for k, wd in enumerate(r["words"], start=1):
+            flat.update({f"word{k}": wd["label"], f"word{k}_onset_s": wd["onset_s"], f"word{k}_offset_s": wd["offset_s"]})
+        w.writerow(flat)
+    _atomic_write(job.out / "stimuli.csv", buf.getvalue())
+    _atomic_write(job.out / "stimuli.json", json.dumps({"format": "avstim-stimuli/1", "job": job.name,
+                                                         "stimuli": rows}, indent=1, sort_keys=True) + "\n")

@@ -1,0 +1,475 @@
+"""Job files: TOML in, a validated :class:`Job` out (see ``docs/jobs.md``).
+
+Every problem is raised before anything is written, as one :class:`AvstimError` line
+``FILE:LINE: [table] key: problem; fix``.  Paths are relative to the job file and must
+lie inside its folder (the job's *root*) or inside one of ``[job] read_roots``; the
+output folder must lie inside the root unless ``[job] allow_outside_root = true``.
+"""
+
+from __future__ import annotations
+
+import difflib
+import itertools
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from render.errors import AvstimError
+from render.farm.tomlpos import Locator
+
+REGISTRY_AUDIO = {"arctic_a0007": "CMU ARCTIC arctic_a0007.wav (fetched by scans.assets.arctic_audio)"}
+MOTIONS = ("audio", "measured", "emg")
+HEAD_FIXED = ("measured", "from_f0", "none", "reversed")
+NOISES_FIXED = ("white", "speech-shaped")
+AXES = ("head", "snr_db", "noise", "av_offset_ms", "audio_from")
+DEFAULT_CHUNK = 8
+_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+_NUM = (int, float)
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, _NUM) and not isinstance(v, bool)
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+# table -> key -> (check, type description, example)
+_JOB_KEYS = {
+    "name": (lambda v: isinstance(v, str) and bool(_ID.match(v)), "a name of letters, digits, '_', '-', '.'", 'name = "study1"'),
+    "out": (lambda v: isinstance(v, str) and v != "", "a folder path string", 'out = "out"'),
+    "read_roots": (lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v), "a list of folder paths",
+                   'read_roots = ["../../shared/data"]'),
+    "allow_outside_root": (lambda v: isinstance(v, bool), "true or false", "allow_outside_root = false"),
+    "fps": (lambda v: _is_num(v) and v > 0 and math.isfinite(v), "a positive number", "fps = 25"),
+    "scene": (lambda v: isinstance(v, str), "a scene preset name", 'scene = "perception"'),
+    "width": (lambda v: _is_int(v) and v >= 2 and v % 2 == 0, "an even positive integer", "width = 64"),
+    "height": (lambda v: _is_int(v) and v >= 2 and v % 2 == 0, "an even positive integer", "height = 48"),
+    "spp": (lambda v: _is_int(v) and v >= 1, "a positive integer (a square: 1, 4, 9, 16, ...)", "spp = 4"),
+    "display": (lambda v: isinstance(v, str), "a display profile name", 'display = "srgb"'),
+    "video_preset": (lambda v: isinstance(v, str), "a video preset name", 'video_preset = "playback"'),
+    "face": (lambda v: isinstance(v, str) and v != "", '"default" or a face model .npz path', 'face = "default"'),
+    "chunk_frames": (lambda v: _is_int(v) and v >= 1, "a positive integer", f"chunk_frames = {DEFAULT_CHUNK}"),
+    "seed": (lambda v: _is_int(v) and v >= 0, "a non-negative integer", "seed = 0"),
+    "audio_align": (lambda v: isinstance(v, str), '"onset", "start" or "word:N"', 'audio_align = "onset"'),
+    "face_method": (lambda v: isinstance(v, str), "a face estimator name", 'face_method = "context-ridge"'),
+    "head_method": (lambda v: isinstance(v, str), "a head estimator name", 'head_method = "context-ridge"'),
+    "resources": (lambda v: isinstance(v, dict) and all(_is_num(x) for x in v.values()),
+                  "a table of Dask worker resources", "resources = { GPU = 1 }"),
+}
+_STIM_KEYS = {
+    "id": (lambda v: isinstance(v, str) and bool(_ID.match(v)), "an id of letters, digits, '_', '-', '.'", 'id = "s1_bbaf3s"'),
+    "audio": (lambda v: isinstance(v, str) and v != "", 'an audio file path or "registry:NAME"', 'audio = "speech.wav"'),
+    "start_s": (lambda v: _is_num(v) and v >= 0, "a number of seconds >= 0", "start_s = 0.5"),
+    "end_s": (lambda v: _is_num(v) and v > 0, "a number of seconds > 0", "end_s = 1.5"),
+    "motion": (lambda v: isinstance(v, str), f"one of {', '.join(MOTIONS)}", 'motion = "audio"'),
+    "track": (lambda v: isinstance(v, str) and v != "", "a track .npz path (FaceTrack or GRID motion file)",
+              'track = "bbaf3s.npz"'),
+    "emg": (lambda v: isinstance(v, str) and v != "", "an EMG .npz path", 'emg = "bbaf3s_emg.npz"'),
+    "alignment": (lambda v: isinstance(v, str) and v != "", "an .npz path with word_labels and word_times",
+                  'alignment = "bbaf3s.npz"'),
+}
+_COND_KEYS = {
+    "head": ("list of strings", 'head = ["measured", "none"]'),
+    "snr_db": ("list of numbers (inf = no noise)", "snr_db = [inf, 0, -6]"),
+    "noise": ('list of "white", "speech-shaped" or noise file paths', 'noise = ["white"]'),
+    "av_offset_ms": ("list of numbers (positive = audio later)", "av_offset_ms = [0, 120]"),
+    "audio_from": ('list of "self" or stimulus ids', 'audio_from = ["self", "other_id"]'),
+}
+_TOP = {"job": "[job]", "stimulus": "[[stimulus]]", "conditions": "[conditions]"}
+
+
+@dataclass(frozen=True)
+class Stimulus:
+    """One ``[[stimulus]]`` entry (paths resolved)."""
+
+    id: str
+    audio: Path
+    audio_ref: str
+    start_s: float = 0.0
+    end_s: float | None = None
+    motion: str = "audio"
+    track: Path | None = None
+    emg: Path | None = None
+    alignment: Path | None = None
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One cell of the condition product for one stimulus."""
+
+    id: str
+    stimulus: str
+    head: str
+    snr_db: float
+    noise: str
+    av_offset_ms: float
+    audio_from: str
+
+    def values(self) -> dict:
+        return {"head": self.head, "snr_db": self.snr_db, "noise": self.noise,
+                "av_offset_ms": self.av_offset_ms, "audio_from": self.audio_from}
+
+
+@dataclass
+class Job:
+    path: Path
+    root: Path
+    out: Path
+    name: str
+    fps: float = 25.0
+    scene: str = "perception"
+    width: int | None = None
+    height: int | None = None
+    spp: int | None = None
+    display: str = "srgb"
+    video_preset: str = "playback"
+    face: Path | None = None
+    chunk_frames: int = DEFAULT_CHUNK
+    seed: int = 0
+    audio_align: str = "onset"
+    face_method: str | None = None
+    head_method: str | None = None
+    resources: dict = field(default_factory=dict)
+    read_roots: tuple = ()
+    stimuli: list = field(default_factory=list)
+    axes: dict = field(default_factory=dict)  # only the axes the file names
+    conditions: list = field(default_factory=list)
+
+    def stimulus(self, sid: str) -> Stimulus:
+        return next(s for s in self.stimuli if s.id == sid)
+
+
+class _Checker:
+    def __init__(self, path: Path, text: str):
+        self.path = path
+        self.loc = Locator(text)
+
+    def fail(self, where: tuple, problem: str, fix: str):
+        line = self.loc.line(*where)
+        raise AvstimError(f"{self.path}:{line}: {_where(where)}: {problem}; {fix}")
+
+
+def _where(path: tuple) -> str:
+    if not path:
+        return "job file"
+    head = path[0]
+    if head == "stimulus" and len(path) > 1 and isinstance(path[1], int):
+        rest = ".".join(str(p) for p in path[2:])
+        return f"[[stimulus]] #{path[1] + 1}" + (f" {rest}" if rest else "")
+    table = _TOP.get(head, f"[{head}]")
+    rest = ".".join(str(p) for p in path[1:])
+    return table + (f" {rest}" if rest else "")
+
+
+def _unknown(ck: _Checker, where: tuple, key: str, valid) -> None:
+    close = difflib.get_close_matches(key, list(valid), n=1)
+    hint = f"did you mean '{close[0]}'? " if close else ""
+    ck.fail((*where, key), f"unknown key '{key}'", f"{hint}valid keys: {', '.join(valid)}")
+
+
+def _fmt_num(v: float) -> str:
+    if math.isinf(v):
+        return "inf" if v > 0 else "-inf"
+    s = f"{v:g}"
+    return s.replace("-", "m").replace(".", "p")
+
+
+def _slug(v: str) -> str:
+    return re.sub(r"[^A-Za-z0-9.-]+", "-", v).strip("-") or "x"
+
+
+def condition_id(stim: str, values: dict, axes: dict) -> str:
+    """``<stimulus>_head-none_snr-0_off-120`` from the axes the job varies (> 1 value)."""
+    parts = [stim]
+    for axis in AXES:
+        if len(axes.get(axis, ())) < 2:
+            continue
+        v = values[axis]
+        if axis == "head":
+            parts.append(f"head-{_slug(v)}")
+        elif axis == "snr_db":
+            parts.append(f"snr-{_fmt_num(v)}")
+        elif axis == "noise":
+            parts.append(f"noise-{_slug(Path(v).stem if v not in NOISES_FIXED else v)}")
+        elif axis == "av_offset_ms":
+            parts.append(f"off-{_fmt_num(v)}")
+        elif axis == "audio_from":
+            parts.append(f"audio-{_slug(v)}")
+    return "_".join(parts)
+
+
+def _resolve(ck: _Checker, where: tuple, text: str, root: Path, read_roots: tuple, *, allow_outside: bool,
+             must_exist: str | None, write: bool = False) -> Path:
+    p = Path(text).expanduser()
+    p = (ck.path.parent / p) if not p.is_absolute() else p
+    p = p.resolve()
+    allowed = (root,) if write else (root, *read_roots)
+    if not allow_outside and not any(p == r or r in p.parents for r in allowed):
+        extra = "" if write else " or add its folder to [job] read_roots"
+        ck.fail(where, f"path '{text}' resolves to {p}, outside the job's root {root}",
+                f"use a path inside {root}{extra}, or set [job] allow_outside_root = true")
+    if must_exist == "file" and not p.is_file():
+        ck.fail(where, f"file '{text}' not found (looked at {p})", "fix the path (it is relative to the job file)")
+    if must_exist == "dir" and not p.is_dir():
+        ck.fail(where, f"folder '{text}' not found (looked at {p})", "fix the path (it is relative to the job file)")
+    return p
+
+
+def load_job(path) -> Job:
+    """Parse and validate a job file; returns a :class:`Job` (nothing is written)."""
+    path = Path(path)
+    if not path.is_file():
+        raise AvstimError(f"{path}: job file not found; pass the path of a .toml job file (see docs/jobs.md)")
+    raw = path.read_bytes()
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise AvstimError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start}); save the job file as UTF-8") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        msg = str(exc)
+        m = re.search(r"\(at line (\d+), column (\d+)\)", msg)
+        line = m.group(1) if m else "1"
+        msg = re.sub(r"\s*\(at line \d+, column \d+\)", "", msg) if m else msg
+        raise AvstimError(f"{path}:{line}: TOML syntax error: {msg}; fix the syntax "
+                          "(see https://toml.io and docs/jobs.md)") from None
+    return validate(data, path.resolve(), text)
+
+
+def validate(data: dict, path: Path, text: str) -> Job:
+    ck = _Checker(path, text)
+    for key in data:
+        if key not in _TOP:
+            _unknown(ck, (), key, list(_TOP))
+    job_t = data.get("job", {})
+    if not isinstance(job_t, dict):
+        ck.fail(("job",), "must be a table", "write it as a [job] section")
+    for key, value in job_t.items():
+        if key not in _JOB_KEYS:
+            _unknown(ck, ("job",), key, list(_JOB_KEYS))
+        check, kind, example = _JOB_KEYS[key]
+        if not check(value):
+            ck.fail(("job", key), f"{value!r} ({type(value).__name__}) is not {kind}", f"write e.g. {example}")
+    root = path.parent
+    allow_outside = bool(job_t.get("allow_outside_root", False))
+    read_roots = tuple(_resolve(ck, ("job", "read_roots"), r, root, (), allow_outside=True, must_exist="dir")
+                       for r in job_t.get("read_roots", []))
+    out = _resolve(ck, ("job", "out"), job_t.get("out", "out"), root, (), allow_outside=allow_outside,
+                   must_exist=None, write=True)
+    if out == root:
+        ck.fail(("job", "out"), "the output folder is the job's own folder", 'use a sub-folder, e.g. out = "out"')
+    job = Job(path=path, root=root, out=out, name=job_t.get("name", _slug(path.stem)), read_roots=read_roots)
+    for key in ("fps", "scene", "width", "height", "spp", "display", "video_preset", "chunk_frames", "seed",
+                "audio_align", "face_method", "head_method", "resources"):
+        if key in job_t:
+            setattr(job, key, job_t[key])
+    job.fps = float(job.fps)
+    _check_names(ck, job_t, job)
+    if "face" in job_t and job_t["face"] != "default":
+        job.face = _resolve(ck, ("job", "face"), job_t["face"], root, read_roots, allow_outside=allow_outside,
+                            must_exist="file")
+
+    # stimuli
+    stims = data.get("stimulus")
+    if stims is None:
+        ck.fail((), "no [[stimulus]] entries", 'add at least one: [[stimulus]] id = "s1" audio = "speech.wav"')
+    if not isinstance(stims, list) or not all(isinstance(s, dict) for s in stims):
+        ck.fail(("stimulus",), "must be an array of tables", "write each as a [[stimulus]] section")
+    seen: dict[str, int] = {}
+    for i, st in enumerate(stims):
+        w = ("stimulus", i)
+        for key, value in st.items():
+            if key not in _STIM_KEYS:
+                _unknown(ck, w, key, list(_STIM_KEYS))
+            check, kind, example = _STIM_KEYS[key]
+            if not check(value):
+                ck.fail((*w, key), f"{value!r} ({type(value).__name__}) is not {kind}", f"write e.g. {example}")
+        for key in ("id", "audio"):
+            if key not in st:
+                ck.fail(w, f"missing key '{key}'", f"add e.g. {_STIM_KEYS[key][2]}")
+        sid = st["id"]
+        if sid in seen:
+            ck.fail((*w, "id"), f"duplicate stimulus id '{sid}' (first used in [[stimulus]] #{seen[sid] + 1})",
+                    "give every [[stimulus]] its own id")
+        seen[sid] = i
+        motion = st.get("motion", "audio")
+        if motion not in MOTIONS:
+            ck.fail((*w, "motion"), f"unknown motion source '{motion}'", f"use one of {', '.join(MOTIONS)}")
+        audio_ref = st["audio"]
+        if audio_ref.startswith("registry:"):
+            name = audio_ref.split(":", 1)[1]
+            if name not in REGISTRY_AUDIO:
+                ck.fail((*w, "audio"), f"unknown registry audio '{name}'",
+                        f"use one of {', '.join('registry:' + n for n in REGISTRY_AUDIO)} or a file path")
+            from scans import assets
+
+            audio = Path(assets.arctic_audio())
+        else:
+            audio = _resolve(ck, (*w, "audio"), audio_ref, root, read_roots, allow_outside=allow_outside,
+                             must_exist="file")
+        paths = {}
+        for key in ("track", "emg", "alignment"):
+            if key in st:
+                paths[key] = _resolve(ck, (*w, key), st[key], root, read_roots, allow_outside=allow_outside,
+                                      must_exist="file")
+        if motion == "measured" and "track" not in paths:
+            ck.fail((*w, "motion"), "motion = \"measured\" needs a recorded track",
+                    'add track = "<FaceTrack or GRID motion .npz>" or use motion = "audio"')
+        if motion == "emg" and "emg" not in paths:
+            ck.fail((*w, "motion"), "motion = \"emg\" needs an EMG recording", 'add emg = "<EMG .npz>"')
+        start, end = float(st.get("start_s", 0.0)), st.get("end_s")
+        if end is not None and end <= start:
+            ck.fail((*w, "end_s"), f"end_s = {end} is not after start_s = {start}", "make end_s larger than start_s")
+        job.stimuli.append(Stimulus(id=sid, audio=audio, audio_ref=audio_ref, start_s=start,
+                                    end_s=None if end is None else float(end), motion=motion,
+                                    track=paths.get("track"), emg=paths.get("emg"),
+                                    alignment=paths.get("alignment") or _grid_alignment(paths.get("track"))))
+
+    # conditions
+    cond_t = data.get("conditions", {})
+    if not isinstance(cond_t, dict):
+        ck.fail(("conditions",), "must be a table", "write it as a [conditions] section")
+    ids = set(seen)
+    for key, value in cond_t.items():
+        if key not in _COND_KEYS:
+            _unknown(ck, ("conditions",), key, list(_COND_KEYS))
+        kind, example = _COND_KEYS[key]
+        w = ("conditions", key)
+        if not isinstance(value, list):
+            ck.fail(w, f"{value!r} ({type(value).__name__}) is not a list", f"condition axes are lists: {example}")
+        if not value:
+            ck.fail(w, "empty condition list (the product would have no stimuli)",
+                    f"give at least one value, e.g. {example}, or remove the key")
+        for v in value:
+            _check_axis_value(ck, w, key, v, ids, job, read_roots, allow_outside)
+        if len(set(map(repr, value))) != len(value):
+            ck.fail(w, f"repeated value in {value!r}", "list each condition value once")
+        job.axes[key] = list(value)
+    _check_align(ck, job)
+    for st in job.stimuli:
+        for h in job.axes.get("head", []):
+            if h == "measured" and st.motion != "measured":
+                ck.fail(("conditions", "head"), f"head = \"measured\" but [[stimulus]] '{st.id}' has no measured "
+                        f"motion (motion = \"{st.motion}\")",
+                        'give that stimulus motion = "measured" and a track, or use "from_f0" / "none"')
+    job.conditions = expand(job)
+    cids: dict[str, Condition] = {}
+    for c in job.conditions:
+        if c.id in cids:
+            ck.fail(("conditions",), f"two conditions get the same stimulus id '{c.id}'",
+                    "use stimulus ids and noise file names that stay distinct")
+        cids[c.id] = c
+    return job
+
+
+def _default_head(st: Stimulus) -> str:
+    return "measured" if st.motion == "measured" else "from_f0"
+
+
+def expand(job: Job) -> list[Condition]:
+    """The condition product, stimuli outermost, axes in :data:`AXES` order."""
+    out = []
+    for st in job.stimuli:
+        lists = [job.axes.get("head", [_default_head(st)]), job.axes.get("snr_db", [math.inf]),
+                 job.axes.get("noise", ["white"]), job.axes.get("av_offset_ms", [0.0]),
+                 job.axes.get("audio_from", ["self"])]
+        for head, snr, noise, off, src in itertools.product(*lists):
+            values = {"head": head, "snr_db": float(snr), "noise": noise, "av_offset_ms": float(off),
+                      "audio_from": src}
+            out.append(Condition(id=condition_id(st.id, values, job.axes), stimulus=st.id, **values))
+    return out
+
+
+def _check_axis_value(ck, w, key, v, ids, job, read_roots, allow_outside) -> None:
+    kind, example = _COND_KEYS[key]
+    if key in ("snr_db", "av_offset_ms"):
+        if not _is_num(v):
+            ck.fail(w, f"value {v!r} is a {type(v).__name__}, not a number",
+                    f"write numbers without quotes: {example}")
+        if key == "av_offset_ms" and not math.isfinite(v):
+            ck.fail(w, f"value {v!r} is not finite", f"give offsets in ms, e.g. {example}")
+        if key == "snr_db" and (math.isnan(v) or v == -math.inf):
+            ck.fail(w, f"value {v!r} is not a usable SNR", f"use dB values or inf for no noise: {example}")
+        return
+    if not isinstance(v, str):
+        ck.fail(w, f"value {v!r} is a {type(v).__name__}, not a string", f"write e.g. {example}")
+    if key == "head":
+        if v in HEAD_FIXED:
+            return
+        if v.startswith("other:") and v[6:] in ids:
+            return
+        if v.startswith("other:"):
+            ck.fail(w, f"head '{v}' names no [[stimulus]] id", f"use other:<id> with one of {', '.join(sorted(ids))}")
+        ck.fail(w, f"unknown head motion '{v}'", f"use {', '.join(HEAD_FIXED)} or other:<stimulus id>")
+    if key == "audio_from":
+        if v != "self" and v not in ids:
+            ck.fail(w, f"audio_from '{v}' names no [[stimulus]] id", f"use \"self\" or one of {', '.join(sorted(ids))}")
+        return
+    if key == "noise" and v not in NOISES_FIXED:
+        _resolve(ck, w, v, job.root, read_roots, allow_outside=allow_outside, must_exist="file")
+
+
+def noise_path(job: Job, value: str) -> Path | None:
+    if value in NOISES_FIXED:
+        return None
+    p = Path(value).expanduser()
+    return (job.path.parent / p).resolve() if not p.is_absolute() else p.resolve()
+
+
+def _check_align(ck, job: Job) -> None:
+    a = job.audio_align
+    if a in ("onset", "start"):
+        return
+    m = re.fullmatch(r"word:(\d+)", a)
+    if not m:
+        ck.fail(("job", "audio_align"), f"unknown alignment '{a}'",
+                'use "onset" (speech onsets), "start" (file starts) or "word:N" (N-th word, from 1)')
+    if int(m.group(1)) < 1:
+        ck.fail(("job", "audio_align"), "words are counted from 1", 'write e.g. audio_align = "word:1"')
+    if "audio_from" in job.axes:
+        for st in job.stimuli:
+            if st.alignment is None:
+                ck.fail(("job", "audio_align"), f"'{a}' needs word alignments but [[stimulus]] '{st.id}' has none",
+                        'add alignment = "<npz with word_labels, word_times>" to it or use audio_align = "onset"')
+
+
+def _check_names(ck, job_t: dict, job: Job) -> None:
+    from render.output import DISPLAYS
+    from render.video import PRESETS
+    from scenes import presets
+
+    if job.scene not in presets.PRESETS:
+        ck.fail(("job", "scene"), f"unknown scene preset '{job.scene}'", f"use one of {', '.join(sorted(presets.PRESETS))}")
+    if job.display not in DISPLAYS:
+        ck.fail(("job", "display"), f"unknown display profile '{job.display}'", f"use one of {', '.join(DISPLAYS)}")
+    if job.video_preset not in PRESETS:
+        ck.fail(("job", "video_preset"), f"unknown video preset '{job.video_preset}'", f"use one of {', '.join(PRESETS)}")
+    from estimation.face import FACE_METHODS
+    from estimation.head import HEAD_METHODS
+
+    for key, valid in (("face_method", FACE_METHODS), ("head_method", HEAD_METHODS)):
+        v = getattr(job, key)
+        if v is not None and v not in valid:
+            ck.fail(("job", key), f"unknown estimator '{v}'", f"use one of {', '.join(valid)}")
+    if job.spp is not None and math.isqrt(job.spp) ** 2 != job.spp:
+        ck.fail(("job", "spp"), f"{job.spp} is not a square (the stratified sampler rounds it)",
+                f"use {math.isqrt(job.spp) ** 2 or 1} or {(math.isqrt(job.spp) + 1) ** 2}")
+
+
+def _grid_alignment(track: Path | None) -> Path | None:
+    """A GRID motion .npz carries its word alignment; use it when no other is given."""
+    if track is None or track.suffix != ".npz":
+        return None
+    import numpy as np
+
+    try:
+        with np.load(track, allow_pickle=False) as z:
+            return track if "word_labels" in z.files and "word_times" in z.files else None
+    except Exception:  # noqa: BLE001 - unreadable files are reported when the track is loaded
+        return None

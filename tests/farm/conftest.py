@@ -1,0 +1,113 @@
+"""Fixtures for the farm tests: a tiny 2x2x2 job (32x24 px, 1 spp, 0.4 s of real speech)
+and one real Dask LocalCluster (2 worker processes x 1 thread) shared by the module."""
+
+import hashlib
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+JOB = """\
+[job]
+out = "out"
+width = 32
+height = 24
+spp = 1
+chunk_frames = {chunk}
+face_method = "linear"
+head_method = "linear"
+
+[[stimulus]]
+id = "arctic"
+audio = "speech.wav"
+
+[conditions]
+head = ["from_f0", "none"]
+snr_db = [inf, 0]
+av_offset_ms = [0, 120]
+"""
+
+
+def make_job(root: Path, arctic, *, chunk: int = 4, text: str | None = None) -> Path:
+    import soundfile as sf
+
+    root.mkdir(parents=True, exist_ok=True)
+    x, sr = sf.read(arctic)
+    sf.write(root / "speech.wav", x[int(0.5 * sr): int(0.9 * sr)], sr)
+    job = root / "job.toml"
+    job.write_text(text if text is not None else JOB.format(chunk=chunk))
+    return job
+
+
+def _digest(p: Path) -> str:
+    """sha256 of a file's bytes — except the H.264 bitstream bytes: the libx264 encode
+    through render.video.StimulusWriter is not byte-stable run to run (see the farm
+    report), so for videos the decoded audio samples and frame count are hashed, and the
+    video's own sha256 is left out of sidecars and stimulus lists."""
+    import csv
+    import io
+    import json
+
+    if p.suffix in (".mp4", ".mkv", ".mov"):
+        import av
+        import numpy as np
+
+        with av.open(str(p)) as c:
+            pcm = np.concatenate([f.to_ndarray().ravel() for f in c.decode(audio=0)])
+        with av.open(str(p)) as c:
+            n = sum(1 for _ in c.decode(video=0))
+        return hashlib.sha256(pcm.tobytes() + str(n).encode()).hexdigest()
+    if p.name == "stimuli.csv":
+        rows = list(csv.DictReader(io.StringIO(p.read_text())))
+        return hashlib.sha256(json.dumps([{k: v for k, v in r.items() if k != "sha256"} for r in rows]).encode()).hexdigest()
+    if p.suffix == ".json":
+        d = json.loads(p.read_text())
+        d.pop("outputs", None)
+        for s in d.get("stimuli", []):
+            s.pop("sha256", None)
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+    return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+def output_hashes(out: Path) -> dict:
+    """A digest of every output file (the manifest's line order and the lock excluded)."""
+    return {str(p.relative_to(out)): _digest(p)
+            for p in sorted(out.rglob("*")) if p.is_file() and p.name not in ("manifest.jsonl", ".lock")}
+
+
+@pytest.fixture(scope="session")
+def cluster_client():
+    from distributed import Client, LocalCluster
+
+    env = {"AVSTIM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, env=env, dashboard_address=":0")
+    client = Client(cluster)
+    yield client
+    client.close()
+    cluster.close()
+
+
+@pytest.fixture(scope="session")
+def reference(tmp_path_factory, arctic, cluster_client):
+    """A clean run of the 2x2x2 job: (job path, summary, output hashes)."""
+    from render.farm.runner import run_job
+
+    root = tmp_path_factory.mktemp("reference")
+    job = make_job(root, arctic)
+    summary = run_job(job, client=cluster_client)
+    return job, summary, output_hashes(root / "out")
+
+
+def copy_job(src_job: Path, dst: Path) -> Path:
+    shutil.copytree(src_job.parent, dst)
+    return dst / "job.toml"
+
+
+@pytest.fixture
+def farm():
+    """Helpers: ``farm.make_job(root, arctic, chunk=, text=)``, ``farm.output_hashes(out)``,
+    ``farm.copy_job(job, dst)``."""
+    import types
+
+    return types.SimpleNamespace(make_job=make_job, output_hashes=output_hashes, copy_job=copy_job)

@@ -1,0 +1,91 @@
+"""Audio and head-motion conditions on real speech (CMU ARCTIC)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from render.farm import conditions as cond
+
+
+@pytest.fixture(scope="module")
+def speech(arctic):
+    import soundfile as sf
+
+    x, sr = sf.read(arctic)
+    return x[int(0.3 * sr): int(1.5 * sr)], sr
+
+
+@pytest.mark.parametrize("kind", ["white", "speech-shaped"])
+@pytest.mark.parametrize("snr", [10.0, 0.0, -6.0])
+def test_mix_reaches_the_snr(speech, kind, snr):
+    x, sr = speech
+    noise = cond.make_noise(kind, len(x), sr, cond.rng_for(0, "s", "noise"), speech=x)
+    mix, gain = cond.mix_at_snr(x, noise, snr)
+    g = 10 ** (gain / 20)
+    n = mix / g - x
+    assert 10 * np.log10(np.mean(x ** 2) / np.mean(n ** 2)) == pytest.approx(snr, abs=1e-6)
+    assert np.max(np.abs(mix)) <= 0.999 + 1e-12
+
+
+def test_speech_shaped_noise_follows_the_speech_spectrum(speech):
+    from scipy.signal import welch
+
+    x, sr = speech
+    rng = cond.rng_for(0, "x")
+    ss = cond.make_noise("speech-shaped", len(x), sr, rng, speech=x)
+    wn = cond.make_noise("white", len(x), sr, rng)
+    _, px = welch(x, sr, nperseg=512)
+    _, ps = welch(ss, sr, nperseg=512)
+    _, pw = welch(wn, sr, nperseg=512)
+    lx = np.log(px + 1e-20)
+    assert np.corrcoef(lx, np.log(ps))[0, 1] > 0.9 > np.corrcoef(lx, np.log(pw))[0, 1] + 0.3
+
+
+def test_noise_is_deterministic_per_stimulus(speech):
+    x, sr = speech
+    a = cond.make_noise("white", 100, sr, cond.rng_for(3, "s1"))
+    assert np.array_equal(a, cond.make_noise("white", 100, sr, cond.rng_for(3, "s1")))
+    assert not np.array_equal(a, cond.make_noise("white", 100, sr, cond.rng_for(3, "s2")))
+
+
+def test_noise_file_is_resampled_and_repeated(tmp_path, speech):
+    import soundfile as sf
+
+    x, sr = speech
+    sf.write(tmp_path / "n.wav", np.sin(np.arange(800) / 3.0) * 0.5, 8000)
+    n = cond.make_noise("file", 5000, sr, cond.rng_for(0), path=tmp_path / "n.wav")
+    assert n.shape == (5000,) and np.array_equal(n[:1600], n[1600:3200])
+
+
+def test_offset_positive_means_audio_later():
+    x = np.arange(1, 11, dtype=float)
+    assert np.array_equal(cond.place(x, 10, 3), [0, 0, 0, 1, 2, 3, 4, 5, 6, 7])
+    assert np.array_equal(cond.place(x, 10, -3), [4, 5, 6, 7, 8, 9, 10, 0, 0, 0])
+
+
+def test_onset_and_words(speech):
+    x, sr = speech
+    y = np.concatenate([np.zeros(sr // 4), x])
+    assert cond.speech_onset(y, sr) == pytest.approx(cond.speech_onset(x, sr) + 0.25, abs=0.011)
+    words = [("sil", 0.0, 0.3), ("bin", 0.3, 0.5), ("blue", 0.5, 0.9)]
+    assert cond.spoken(cond.shift_words(words, 0.12, 0.8)) == [("bin", 0.42, 0.62), ("blue", 0.62, 0.8)]
+
+
+def test_head_motions():
+    own = np.arange(30, dtype=float).reshape(5, 6)
+    other = np.ones((3, 6))
+    assert np.array_equal(cond.head_motion("reversed", own), own[::-1])
+    assert not cond.head_motion("none", own).any()
+    o = cond.head_motion("other", own, other)
+    assert o.shape == own.shape and np.all(o == 1)
+    with pytest.raises(Exception, match="valid: measured, from_f0, none, reversed"):
+        cond.head_motion("nod", own)
+
+
+def test_silent_stimulus_with_snr_is_an_error():
+    from render.errors import AvstimError
+
+    with pytest.raises(AvstimError, match="silent"):
+        cond.mix_at_snr(np.zeros(10), np.ones(10), 0.0)
+    assert cond.mix_at_snr(np.zeros(10), None, math.inf)[1] == 0.0

@@ -1,0 +1,113 @@
+"""Job-file validation: one-line errors with file, line and fix; nothing written."""
+
+import math
+import re
+
+import pytest
+
+from render.errors import AvstimError
+from render.farm.spec import condition_id, load_job
+from render.farm.tomlpos import key_lines
+
+
+GOOD = """\
+[job]
+out = "out"
+width = 32
+height = 24
+spp = 1
+
+[[stimulus]]
+id = "a"
+audio = "speech.wav"
+
+[[stimulus]]
+id = "b"
+audio = "speech.wav"
+start_s = 0.1
+
+[conditions]
+head = ["from_f0", "none", "other:b"]
+snr_db = [inf, 0, -5.5]
+av_offset_ms = [0, -40]
+audio_from = ["self", "b"]
+"""
+
+# (case, text replacement (old, new), the line the error must name, words the message must hold)
+BAD = [
+    ("unknown key", ("spp = 1", "sp = 1"), "sp = 1", r"unknown key 'sp'.*did you mean 'spp'"),
+    ("wrong type", ("width = 32", 'width = "32"'), 'width = "32"', r"\[job\] width: '32' \(str\) is not an even"),
+    ("missing audio", ('audio = "speech.wav"\nstart_s', 'audio = "nope.wav"\nstart_s'), 'audio = "nope.wav"',
+     r"\[\[stimulus\]\] #2 audio: file 'nope.wav' not found"),
+    ("path escaping root", ('out = "out"', 'out = "../elsewhere"'), 'out = "../elsewhere"',
+     r"outside the job's root.*allow_outside_root"),
+    ("audio escaping root", ('id = "a"\naudio = "speech.wav"', 'id = "a"\naudio = "../speech.wav"'),
+     'audio = "../speech.wav"', r"outside the job's root.*read_roots"),
+    ("snr as string", ("snr_db = [inf, 0, -5.5]", 'snr_db = [inf, "0", -5.5]'), "snr_db", r"'0' is a str, not a number.*without quotes"),
+    ("empty condition list", ("av_offset_ms = [0, -40]", "av_offset_ms = [\n]"), "av_offset_ms",
+     r"empty condition list.*at least one value"),
+    ("duplicate stimulus ids", ('id = "b"', 'id = "a"'), 'id = "a"\naudio = "speech.wav"\nstart_s',
+     r"duplicate stimulus id 'a'.*#1.*its own id"),
+    ("unknown head", ('"other:b"]', '"other:zz"]'), "head =", r"names no \[\[stimulus\]\] id.*other:<id>"),
+    ("unknown table", ("[conditions]", "[condition]"), "[condition]", r"unknown key 'condition'.*did you mean 'conditions'"),
+    ("toml syntax", ("spp = 1", "spp = = 1"), "spp = = 1", r"TOML syntax error"),
+    ("measured head without track", ('"other:b"]', '"measured"]'), "head =", r"no measured motion"),
+    ("odd width", ("width = 32", "width = 33"), "width = 33", r"even positive integer"),
+    ("non-square spp", ("spp = 1", "spp = 2"), "spp = 2", r"not a square.*use 1 or 4"),
+]
+
+
+def _line_of(text: str, needle: str) -> int:
+    return text[: text.index(needle)].count("\n") + 1
+
+
+@pytest.mark.parametrize("case,change,at,match", BAD, ids=[b[0] for b in BAD])
+def test_bad_job_files(tmp_path, arctic, case, change, at, match, farm):
+    text = GOOD.replace(*change)
+    assert text != GOOD
+    job = farm.make_job(tmp_path / "j", arctic, text=text)
+    before = sorted(p.name for p in (tmp_path / "j").iterdir())
+    with pytest.raises(AvstimError, match=match) as exc:
+        load_job(job)
+    msg = str(exc.value)
+    assert "\n" not in msg
+    m = re.match(r"(.+?):(\d+): ", msg)
+    assert m and m.group(1) == str(job.resolve())
+    assert int(m.group(2)) == _line_of(text, at), msg
+    assert ";" in msg  # problem; fix
+    assert sorted(p.name for p in (tmp_path / "j").iterdir()) == before
+
+
+def test_bad_job_cli_prints_one_line_and_writes_nothing(tmp_path, arctic, capsys, farm):
+    from render.cli import main
+
+    job = farm.make_job(tmp_path / "j", arctic, text=GOOD.replace("snr_db = [inf, 0, -5.5]", 'snr_db = ["10"]'))
+    assert main(["farm", "run", str(job), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("avstim: error: ") and f"{job.resolve()}:18:" in err[0]
+    assert not (tmp_path / "j" / "out").exists()
+
+
+def test_good_job_expands_the_product(tmp_path, arctic, farm):
+    job = load_job(farm.make_job(tmp_path / "j", arctic, text=GOOD))
+    assert len(job.conditions) == 2 * 3 * 3 * 2 * 2
+    ids = [c.id for c in job.conditions]
+    assert len(set(ids)) == len(ids)
+    assert "a_head-other-b_snr-m5p5_off-m40_audio-b" in ids
+    assert job.conditions[0].snr_db == math.inf and job.out == (tmp_path / "j" / "out").resolve()
+    assert job.stimulus("b").start_s == 0.1
+
+
+def test_condition_id_names_only_given_axes():
+    v = {"head": "none", "snr_db": 0.0, "noise": "white", "av_offset_ms": 120.0, "audio_from": "self"}
+    assert condition_id("s", v, {"head": [1, 2], "noise": ["white"], "av_offset_ms": [1, 2]}) == "s_head-none_off-120"
+
+
+def test_key_lines_handles_multiline_values_and_array_tables():
+    text = ('# c\n[job]\nname = "x"  # [not a table]\nlist = [\n  1, # ]\n  "]",\n]\nafter = 1\n'
+            '[[stimulus]]\nid = "a"\n[[stimulus]]\n"id" = """\nmulti\n= no\n"""\nx.y = 2\n')
+    lines = key_lines(text)
+    assert lines[("job", "name")] == 3 and lines[("job", "list")] == 4 and lines[("job", "after")] == 8
+    assert lines[("stimulus", 0, "id")] == 10 and lines[("stimulus", 1)] == 11
+    assert lines[("stimulus", 1, "id")] == 12 and lines[("stimulus", 1, "x", "y")] == 16
+    assert ("stimulus", 1, "no") not in lines
