@@ -36,7 +36,7 @@ def cmd_demo(args) -> int:
     out = Path(args.out)
     sidecar = render_stimulus(audio, out, stem="demo", scene=args.scene, width=w, height=h, spp=args.spp,
                               fps=args.fps, preset="playback", exr=True, progress=not args.quiet)
-    _report_verify(out / "demo.mp4", sidecar)
+    _report_verify(out / "demo.mp4", sidecar, out)
     print(f"wrote {out / 'demo.mp4'} ({sidecar['frame_count']} frames, {sidecar['variant']}, "
           f"{sidecar['seconds']['total']:.1f} s) and {out / 'demo.json'}")
     return 0
@@ -53,20 +53,101 @@ def _report_verify(path: Path, sidecar: dict) -> None:
 
 # ---------------------------------------------------------------------------- render
 def cmd_render(args) -> int:
+    if args.target == "calibration":
+        return cmd_calibration(args)
     from render.stimulus import render_stimulus
+    from render.video import PRESETS
 
+    if not args.audio:
+        raise AvstimError("avstim render: --audio is required (or use 'avstim render calibration --json OUT')")
+    if not args.out:
+        raise AvstimError("avstim render: --out is required (the output folder)")
     w, h = args.size if args.size else (None, None)
     out = Path(args.out)
     stem = args.stem or Path(args.audio).stem
     sidecar = render_stimulus(args.audio, out, stem=stem, track=args.track, face=args.face, scene=args.scene,
                               width=w, height=h, spp=args.spp, fps=args.fps, preset=args.preset,
+                              display=args.display, bits=args.bits, materials_opts={"skin": args.skin},
                               exr=not args.no_exr, progress=not args.quiet)
-    _report_verify(out / f"{stem}.mp4", sidecar)
-    print(f"wrote {out / (stem + '.mp4')} ({sidecar['frame_count']} frames)")
+    video = out / f"{stem}.{PRESETS[args.preset].container}"
+    _report_verify(video, sidecar, out)
+    print(f"wrote {video} ({sidecar['frame_count']} frames, {args.preset}, display {sidecar['display']['profile']}, "
+          f"{sidecar['bits']}-bit, clipped <= {100 * sidecar['clipped_fraction_max']:.2f} % of pixels)")
+    return 0
+
+
+def cmd_calibration(args) -> int:
+    import tempfile
+
+    from render import calibration
+
+    variant = args.variant or "spectral"
+    spp = 64 if args.spp is None else args.spp
+    rep = calibration.run(variant, illuminant=args.illuminant, spp=spp, image=args.image)
+    if variant == "spectral":
+        rgb = calibration.run("rgb", illuminant=args.illuminant, spp=spp)
+        rep["rgb_variant"] = {k: rgb[k] for k in ("variant", "mean_de2000", "max_de2000", "patches")}
+    print(f"ColorChecker Classic, {rep['variant']}, {rep['illuminant']}, {rep['observer']}, {rep['spp']} spp")
+    print(f"{'patch':<24}{'reference L*a*b*':>26}{'rendered L*a*b*':>26}{'dE2000':>9}")
+    for p in rep["patches"]:
+        r, x = p["reference_lab"], p["rendered_lab"]
+        print(f"{p['name']:<24}{r[0]:8.2f}{r[1]:9.2f}{r[2]:9.2f}{x[0]:8.2f}{x[1]:9.2f}{x[2]:9.2f}{p['de2000']:9.3f}")
+    print(f"mean dE2000 {rep['mean_de2000']:.3f}, max {rep['max_de2000']:.3f}")
+    if "rgb_variant" in rep:
+        print(f"({rep['rgb_variant']['variant']}: mean dE2000 {rep['rgb_variant']['mean_de2000']:.3f}, "
+              f"max {rep['rgb_variant']['max_de2000']:.3f})")
+    if args.json:
+        path = Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=path.parent)
+        with os.fdopen(fd, "w") as f:
+            json.dump(rep, f, indent=1)
+        from render.output import publish
+
+        publish(tmp, path)
     return 0
 
 
 # ---------------------------------------------------------------------------- verify
+def _verify_expectations(path: Path, sidecar_path: Path | None, audio: str | None):
+    """(kwargs for render.video.verify, description of the bit-exactness reference)."""
+    expect, ref_desc = {}, None
+    if sidecar_path is not None and sidecar_path.is_file():
+        try:
+            sc = json.loads(sidecar_path.read_text())
+            expect = {"audio_samples": sc["audio_samples"], "sample_rate": sc["audio_sample_rate"], "fps": sc["fps"]}
+        except (ValueError, KeyError) as exc:
+            raise AvstimError(f"{sidecar_path}: not a stimulus sidecar ({exc}); pass --sidecar or remove it") from None
+        if sc.get("video_preset") == "archive":
+            exrs = [k for k in sc.get("outputs", {}) if k.endswith(".exr")]
+            if exrs and all((sidecar_path.parent / k).is_file() for k in exrs):
+                from render.stimulus import display_frames_from_exr
+
+                expect["reference"] = display_frames_from_exr(sc, sidecar_path.parent)
+                ref_desc = f"display frames re-derived from {len(exrs)} EXR frames"
+            elif sc.get("frame_sha256"):
+                expect["reference"] = sc["frame_sha256"]
+                ref_desc = f"{len(sc['frame_sha256'])} display-frame hashes in {sidecar_path.name}"
+    elif audio:
+        from estimation.audio import load_audio
+
+        x, sr = load_audio(audio)
+        expect = {"audio_samples": len(x), "sample_rate": sr}
+    return expect, ref_desc
+
+
+def _report_verify(path: Path, sidecar: dict, out: Path | None = None) -> None:
+    from render.video import verify
+
+    expect = {"audio_samples": sidecar["audio_samples"], "sample_rate": sidecar["audio_sample_rate"],
+              "fps": sidecar["fps"]}
+    if sidecar.get("video_preset") == "archive":
+        expect["reference"] = sidecar["frame_sha256"]
+    problems, _ = verify(path, **expect)
+    if problems:
+        raise AvstimError(f"{path}: the written stimulus fails verification: {problems[0]}")
+
+
 def cmd_verify(args) -> int:
     from render.video import verify
 
@@ -74,19 +155,10 @@ def cmd_verify(args) -> int:
     if not path.is_file():
         raise AvstimError(f"{path}: file not found; pass a stimulus video made by 'avstim render' or 'avstim demo'")
     sidecar_path = Path(args.sidecar) if args.sidecar else path.with_suffix(".json")
-    expect = {}
-    if sidecar_path.is_file():
-        try:
-            sc = json.loads(sidecar_path.read_text())
-            expect = {"audio_samples": sc["audio_samples"], "sample_rate": sc["audio_sample_rate"], "fps": sc["fps"]}
-        except (ValueError, KeyError) as exc:
-            raise AvstimError(f"{sidecar_path}: not a stimulus sidecar ({exc}); pass --sidecar or remove it") from None
-    elif args.audio:
-        from estimation.audio import load_audio
-
-        audio, sr = load_audio(args.audio)
-        expect = {"audio_samples": len(audio), "sample_rate": sr}
+    expect, ref_desc = _verify_expectations(path, sidecar_path, args.audio)
     problems, facts = verify(path, **expect)
+    if ref_desc:
+        facts["bit_exact_reference"] = ref_desc
     if args.json:
         print(json.dumps({"file": str(path), "ok": not problems, "problems": problems, "facts": facts}, indent=1))
     if problems:
@@ -94,8 +166,9 @@ def cmd_verify(args) -> int:
             print(f"FAIL {path}: {p}", file=sys.stderr)
         return 1
     if not args.json:
+        exact = f", bit-exact to the {ref_desc}" if facts.get("bit_exact") else ""
         print(f"OK {path}: {facts['frames']} frames at {facts['fps']:g} fps, {facts['audio_samples']} audio samples "
-              f"at {facts['sample_rate']} Hz, both from 0 s, BT.709-tagged")
+              f"at {facts['sample_rate']} Hz, both from 0 s, BT.709-tagged ({facts['vcodec']}/{facts['acodec']}){exact}")
     return 0
 
 
@@ -145,18 +218,31 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.set_defaults(func=cmd_demo)
 
-    r = sub.add_parser("render", help="render a stimulus from audio (+ optional track and face)")
-    r.add_argument("--audio", required=True)
+    r = sub.add_parser("render", help="render a stimulus from audio (+ optional track and face), or the "
+                                      "ColorChecker calibration target ('avstim render calibration --json OUT')")
+    r.add_argument("target", nargs="?", choices=["calibration"],
+                   help="'calibration': render the ColorChecker target and report CIEDE2000")
+    r.add_argument("--audio")
     r.add_argument("--track", help="face track .npz (default: estimated from the audio)")
     r.add_argument("--face", help="face model .npz (default: the MakeHuman face)")
     r.add_argument("--scene", default="perception", help="scene preset: perception | studio")
-    r.add_argument("--preset", default="playback", help="video preset (playback)")
+    r.add_argument("--preset", default="playback", help="video preset: archive | playback | prores")
+    r.add_argument("--display", default="srgb",
+                   help="display profile: srgb | bt1886[:L_W=100,L_B=0.1] | gamma:a=..,b=..,k=..,gamma=.. | "
+                        "lut:FILE | FILE.json (default srgb)")
+    r.add_argument("--bits", type=int, default=8, help="display bit depth 8 | 10 | 16 (default 8)")
+    r.add_argument("--skin", default="surface", help="skin material: surface | subsurface (volpath)")
     r.add_argument("--size", type=_size, help="WxH")
     r.add_argument("--spp", type=int)
     r.add_argument("--fps", type=float, default=25.0)
     r.add_argument("--stem", help="output file stem (default: the audio's)")
     r.add_argument("--no-exr", action="store_true", help="skip the linear EXR frames")
-    r.add_argument("--out", required=True, help="output folder")
+    r.add_argument("--out", help="output folder")
+    r.add_argument("--json", help="calibration: write the report here")
+    r.add_argument("--variant", choices=["spectral", "rgb"], help="calibration: Mitsuba variant (default spectral, "
+                                                                    "the rgb variant is reported alongside)")
+    r.add_argument("--illuminant", default="D65", help="calibration: D65 | D50 | A | E")
+    r.add_argument("--image", help="calibration: also write the rendered chart as an sRGB PNG")
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=cmd_render)
 

@@ -16,7 +16,8 @@ from scipy.spatial.transform import Rotation
 from render import backend
 from render.errors import AvstimError
 from scans.facemodel import GRID_TO_MODEL, FaceModel
-from scenes import materials, presets
+from scenes import materials as mats
+from scenes import presets
 
 log = logging.getLogger(__name__)
 
@@ -41,19 +42,55 @@ def pose_matrix(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return S @ R @ S, S @ pose[3:]
 
 
+def face_textures(face: FaceModel, base_dir=None) -> tuple[np.ndarray | None, dict]:
+    """The face model's optional per-vertex ``uv`` (N, 2) (v = 0 at the image's top row, which
+    is also Mitsuba's convention) and textures (kind -> path): ``face.texture`` (the albedo
+    image) and/or ``face.textures`` ({'albedo', 'specular', 'normal'}); relative paths are
+    resolved against ``base_dir``, the face file's folder."""
+    from pathlib import Path
+
+    uv = getattr(face, "uv", None)
+    tex = dict(getattr(face, "textures", None) or {})
+    if getattr(face, "texture", None) and "albedo" not in tex:  # scans.facemodel's albedo image field
+        tex["albedo"] = str(face.texture)
+    if uv is not None:
+        uv = np.asarray(uv, dtype=np.float64)
+        if uv.shape != (len(face.vertices), 2) or not np.isfinite(uv).all():
+            raise AvstimError(f"face model: field 'uv' has shape {uv.shape} (or NaN); expected finite "
+                              f"({len(face.vertices)}, 2) texture coordinates")
+    for k, v in tex.items():
+        if v and base_dir is not None and not Path(v).is_absolute():
+            tex[k] = str(Path(base_dir) / v)
+    return uv, tex
+
+
 class FaceRenderer:
     """Renders a face model in a scene preset; the scene is loaded once.
 
     Parameters
     ----------
-    face : FaceModel
-    scene : dict   a spec from :func:`scenes.presets.get`
+    face : FaceModel   (optional ``uv`` (N, 2) and ``textures`` are used when present)
+    scene : dict       a spec from :func:`scenes.presets.get`
+    materials : dict   per-job options: ``{"skin": "surface" | "subsurface"}``
+    base_dir : folder that relative texture paths are resolved against
     """
 
-    def __init__(self, face: FaceModel, scene: dict):
+    def __init__(self, face: FaceModel, scene: dict, *, materials: dict | None = None, base_dir=None):
         presets.validate(scene)
+        opts = dict(materials or {})
+        skin_mode = opts.pop("skin", "surface")
+        if opts:
+            raise AvstimError(f"material options {sorted(opts)} are not known; valid: skin")
         self.face = face
         self.spec = scene
+        uv, textures = face_textures(face, base_dir)
+        # material dicts first: a missing texture fails before anything is loaded
+        part_bsdfs = {part: mats.for_part(part, mode=skin_mode, textures=textures, has_uv=uv is not None)
+                      if part == "skin" else mats.for_part(part) for part in face.part_names}
+        self.material_summary = {"skin": skin_mode, "skin_source": "textures" if textures.get("albedo") else
+                                 f"measured reflectance {mats.SKIN_SPECTRUM[1]!r} "
+                                 f"({mats.SKIN_SPECTRUM[0]})", "textures": textures,
+                                 "parts": {p: d["type"] for p, d in part_bsdfs.items()}}
         self.info = backend.init("rgb")
         mi = backend.mitsuba("rgb")
         self._mi = mi
@@ -68,16 +105,27 @@ class FaceRenderer:
             local = np.full(len(face.vertices), -1, dtype=np.int64)
             local[vidx] = np.arange(len(vidx))
             props = mi.Properties()
-            props["bsdf"] = mi.load_dict(materials.for_part(part))
+            try:
+                props["bsdf"] = mi.load_dict(part_bsdfs[part])
+            except RuntimeError as exc:
+                raise AvstimError(f"face model part {part!r}: Mitsuba cannot load its material "
+                                  f"({str(exc).splitlines()[-1][:200]})") from None
+            if part == "skin" and skin_mode == "subsurface":
+                props["interior"] = mi.load_dict(mats.skin_medium())
+            has_uv = uv is not None
             mesh = mi.Mesh(f"face_{part}", len(vidx), len(tris), props=props,
-                           has_vertex_normals=True, has_vertex_texcoords=False)
+                           has_vertex_normals=True, has_vertex_texcoords=has_uv)
             mp = mi.traverse(mesh)
             mp["vertex_positions"] = mi.Float(face.vertices[vidx].ravel().astype(np.float32))
             mp["faces"] = mi.UInt32(local[tris].ravel().astype(np.uint32))
+            if has_uv:
+                mp["vertex_texcoords"] = mi.Float(uv[vidx].ravel().astype(np.float32))
             mp.update()
             shapes[f"face_{part}"] = mesh
             self._parts.append((f"face_{part}", vidx))
-        self.scene = mi.load_dict(presets.mitsuba_dict(scene, shapes, mi=mi))
+        d = presets.mitsuba_dict(scene, shapes, mi=mi)
+        d["integrator"] = mats.integrator_for(skin_mode, scene["max_depth"])
+        self.scene = mi.load_dict(d)
         self.params = mi.traverse(self.scene)
         self._keys = [f"{name}.vertex_positions" for name, _ in self._parts]
         self.spp = int(scene["spp"])
@@ -97,10 +145,14 @@ class FaceRenderer:
         self.params.update()
 
     def render(self, vertices: np.ndarray, seed: int) -> np.ndarray:
-        """Linear RGB (H, W, 3) float32 for the given world vertices."""
+        """Linear RGB (H, W, 3) float32 for the given world vertices (N, 3)."""
+        self.set_vertices(vertices)
+        return self.render_current(seed)
+
+    def render_current(self, seed: int) -> np.ndarray:
+        """``mi.render`` of the scene as it stands (vertices already set) -> (H, W, 3) float32."""
         import drjit as dr
 
-        self.set_vertices(vertices)
         img = self._mi.render(self.scene, spp=self.spp, seed=int(seed))
         out = np.array(img, dtype=np.float32)
         dr.eval()

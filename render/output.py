@@ -1,9 +1,35 @@
-"""Frame outputs: linear OpenEXR (atomic) and display-referred 8-bit through colour-science."""
+"""Frame outputs: linear OpenEXR (atomic) and display-referred values through colour-science.
+
+Display profiles (:func:`display_profile` parses them; all maths is colour-science's):
+
+``srgb``
+    IEC 61966-2-1 inverse EOTF (``colour.cctf_encoding(..., function="sRGB")``); white
+    luminance ``L_W`` (default 80 cd/m2) is recorded, the encoding is relative.
+``bt1886[:L_W=100,L_B=0.1]``
+    Rec. ITU-R BT.1886 inverse EOTF with the display's measured white and black
+    luminance in cd/m2 (``colour.models.eotf_inverse_BT1886``).
+``gamma:a=..,b=..,k=..,gamma=..``
+    The gamma model PsychoPy fits per gun, ``L = a + (b + k V)^gamma`` (Peirce 2007,
+    PsychoPy ``monitors.calibTools`` "eq. 4"); each parameter is one number or three
+    ``R/G/B`` numbers separated by ``/``.  Inverted with ``colour.gamma_function``.
+``lut:PATH``
+    A measured LUT: a text/CSV file of rows ``V L`` or ``V R G B`` (code value in [0, 1]
+    or 0..2^n-1, measured luminance), or any 1D LUT colour-science reads
+    (``.spi1d``, ``.cube``, ``.csp``); interpreted as the display's EOTF (V -> L) and
+    inverted with ``colour.LUT1D.invert`` / ``LUT3x1D.invert``.
+
+A JSON file (``PATH.json`` with the same keys, e.g. ``{"profile": "gamma", "a": 0.2, ...}``)
+works too.  Exposure: linear RGB is divided by the radiance of the scene's reference white
+card so that the card maps to the display's white luminance (per gun for measured
+profiles); luminance above white is clipped and the fraction of such pixels reported.
+"""
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -12,18 +38,67 @@ from render.errors import AvstimError
 
 # Rec. ITU-R BT.709 / sRGB primaries and D65 white (Mitsuba's *_rgb working space)
 REC709_CHROMATICITIES = (0.64, 0.33, 0.30, 0.60, 0.15, 0.06, 0.3127, 0.3290)
-DISPLAYS = ("srgb",)
+DISPLAYS = ("srgb", "bt1886", "gamma", "lut")
+BITS = (8, 10, 16)
 
 
-def write_exr(path: Path, rgb: np.ndarray, *, frame: int, fps: float, inputs_sha256: str) -> Path:
-    """Write linear scene-referred RGB (H, W, 3) float32 to ``path`` atomically."""
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
+def publish(tmp, path) -> Path:
+    """``os.replace(tmp, path)`` after giving ``tmp`` the usual mode (mkstemp/mkdtemp make 0600/0700)."""
+    os.chmod(tmp, (0o777 if os.path.isdir(tmp) else 0o666) & ~_UMASK)
+    os.replace(tmp, path)
+    return Path(path)
+
+
+# ---------------------------------------------------------------------------- EXR
+def _timecode(frame: int, fps: float):
+    """SMPTE time code (non-drop) for frame ``frame`` at ``fps``."""
+    import OpenEXR
+
+    nominal = max(1, int(round(fps)))
+    f = int(frame)
+    tc = OpenEXR.TimeCode()
+    tc.hours = (f // (3600 * nominal)) % 24
+    tc.minutes = (f // (60 * nominal)) % 60
+    tc.seconds = (f // nominal) % 60
+    tc.frame = f % nominal
+    tc.dropFrame = False
+    return tc
+
+
+EXR_COMPRESSION = {"none": "NO_COMPRESSION", "zip": "ZIP_COMPRESSION", "zips": "ZIPS_COMPRESSION",
+                   "piz": "PIZ_COMPRESSION", "rle": "RLE_COMPRESSION"}
+
+
+def write_exr(path: Path, rgb: np.ndarray, *, frame: int, fps: float, inputs_sha256: str,
+              compression: str = "none") -> Path:
+    """Write linear scene-referred RGB (H, W, 3) float32 to ``path`` atomically.
+
+    ``compression`` (lossless only): 'none' (default), 'zip', 'zips', 'piz', 'rle'.  Measured on
+    a 320x240 16-spp frame: ZIP saves 3.6 % of the size at 6.6x the write time (Monte Carlo
+    noise in float32 hardly compresses), so frames are stored uncompressed by default.
+
+    Header: BT.709 chromaticities, ``framenumber``, ``timeCode`` (SMPTE, non-drop, at the
+    nominal integer rate), ``framesPerSecond`` (exact rational), the frame's time in
+    seconds and the inputs' sha256.
+    """
+    import fractions
+
     import OpenEXR
 
     rgb = np.ascontiguousarray(rgb, dtype=np.float32)
     if rgb.ndim != 3 or rgb.shape[2] != 3:
         raise AvstimError(f"{path}: frame has shape {rgb.shape}; expected (H, W, 3)")
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
+    if compression not in EXR_COMPRESSION:
+        raise AvstimError(f"EXR compression {compression!r} is not known; valid: {', '.join(EXR_COMPRESSION)}")
+    r = fractions.Fraction(fps).limit_denominator(1001)
+    header = {"compression": getattr(OpenEXR, EXR_COMPRESSION[compression]), "type": OpenEXR.scanlineimage,
               "chromaticities": REC709_CHROMATICITIES, "framenumber": int(frame),
+              "timeCode": _timecode(frame, fps),
+              "framesPerSecond": r,  # written as an OpenEXR rational
               "avstim_time_s": f"{frame / fps:.9f}", "avstim_fps": f"{fps:.9g}",
               "avstim_inputs_sha256": inputs_sha256}
     path = Path(path)
@@ -31,26 +106,265 @@ def write_exr(path: Path, rgb: np.ndarray, *, frame: int, fps: float, inputs_sha
     os.close(fd)
     try:
         OpenEXR.File(header, {"RGB": rgb}).write(tmp)
-        os.replace(tmp, path)
+        publish(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
 
 
-def to_display(rgb: np.ndarray, *, white: float, display: str = "srgb", bits: int = 8):
-    """Display values from linear RGB: scale so that ``white`` (the radiance of a
-    reference white card) maps to display white, then the display's inverse EOTF.
+def read_exr(path: Path) -> tuple[np.ndarray, dict]:
+    """(H, W, 3) float32 and the header of an EXR written by :func:`write_exr`."""
+    import OpenEXR
 
-    Returns (uint array (H, W, 3), fraction of clipped pixels).
+    path = Path(path)
+    if not path.is_file():
+        raise AvstimError(f"{path}: EXR file not found")
+    with OpenEXR.File(str(path)) as f:
+        ch = f.channels()
+        if "RGB" in ch:
+            rgb = np.asarray(ch["RGB"].pixels, dtype=np.float32)
+        elif all(c in ch for c in "RGB"):
+            rgb = np.stack([np.asarray(ch[c].pixels, np.float32) for c in "RGB"], -1)
+        else:
+            raise AvstimError(f"{path}: no RGB channels (has {', '.join(ch)})")
+        return rgb, dict(f.header())
+
+
+# ---------------------------------------------------------------------------- display profiles
+def _per_gun(value, name: str, where: str) -> np.ndarray:
+    try:
+        if isinstance(value, str):
+            parts = [float(v) for v in value.split("/")]
+        else:
+            parts = [float(v) for v in np.atleast_1d(value)]
+    except ValueError:
+        raise AvstimError(f"display profile {where}: {name}={value!r} is not a number (or R/G/B numbers)") from None
+    if len(parts) not in (1, 3) or not np.all(np.isfinite(parts)):
+        raise AvstimError(f"display profile {where}: {name}={value!r}; give one number or three R/G/B numbers")
+    return np.broadcast_to(np.asarray(parts, float), (3,)).copy()
+
+
+@dataclass
+class DisplayProfile:
+    """A display's transfer function and white/black luminance (cd/m2).
+
+    Use :func:`display_profile` to make one; :meth:`encode` maps white-relative linear RGB
+    (H, W, 3) (1.0 = the reference white card) to display code values in [0, 1].
     """
+
+    name: str
+    L_W: float = 80.0
+    L_B: float = 0.0
+    gamma: dict = field(default_factory=dict)  # a, b, k, gamma: (3,) arrays
+    lut_path: str | None = None
+    _lut: object = None  # colour.LUT1D / LUT3x1D (V -> L), inverted lazily
+    _lut_inv: object = None
+    _L_max: np.ndarray | None = None  # per gun white luminance for gamma/lut
+    _L_min: np.ndarray | None = None  # per gun black luminance for lut
+
+    @property
+    def transfer(self) -> str:
+        """The video transfer tag that matches the encoding: 'srgb' or 'bt709'."""
+        return "srgb" if self.name == "srgb" else "bt709"
+
+    def spec(self) -> dict:
+        """A dict that :func:`display_profile` turns back into this profile (for sidecars)."""
+        if self.name == "gamma":
+            return {"profile": "gamma", **{k: v.tolist() for k, v in self.gamma.items()}}
+        if self.name == "lut":
+            return {"profile": "lut", "lut": self.lut_path}
+        return {"profile": self.name, "L_W": float(self.L_W), "L_B": float(self.L_B)}
+
+    def describe(self) -> dict:
+        d = {"profile": self.name, "L_W": float(self.L_W), "L_B": float(self.L_B)}
+        if self.name == "gamma":
+            d.update({k: v.tolist() for k, v in self.gamma.items()})
+        if self.name == "lut":
+            d["lut"] = self.lut_path
+        if self._L_max is not None:
+            d["L_max_per_gun"] = self._L_max.tolist()
+        return d
+
+    def encode(self, x: np.ndarray) -> tuple[np.ndarray, float]:
+        """(H, W, 3) white-relative linear RGB -> (code values in [0, 1], clipped fraction)."""
+        import colour
+
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim < 1 or x.shape[-1] != 3:
+            raise AvstimError(f"display encoding: frame has shape {x.shape}; expected (..., 3)")
+        clipped = float(np.mean(x.max(axis=-1) > 1.0))
+        x = np.clip(x, 0.0, 1.0)
+        if self.name == "srgb":
+            v = colour.cctf_encoding(x, function="sRGB")
+        elif self.name == "bt1886":
+            L = np.clip(x * self.L_W, self.L_B, self.L_W)
+            v = colour.models.eotf_inverse_BT1886(L, L_B=self.L_B, L_W=self.L_W)
+        elif self.name == "gamma":
+            g = self.gamma
+            L_min = g["a"] + colour.gamma_function(np.clip(g["b"], 0, None), g["gamma"])
+            L = np.clip(x * self._L_max, L_min, self._L_max)
+            v = (colour.gamma_function(L - g["a"], 1.0 / g["gamma"], "Clamp") - g["b"]) / g["k"]
+        elif self.name == "lut":
+            if self._lut_inv is None:
+                self._lut_inv = self._lut.invert()
+            v = self._lut_inv.apply(np.clip(x * self._L_max, self._L_min, self._L_max))
+        else:  # pragma: no cover - display_profile() only makes known names
+            raise AvstimError(f"display profile {self.name!r} is not known; valid: {', '.join(DISPLAYS)}")
+        v = np.asarray(v, dtype=np.float64)
+        np.nan_to_num(v, copy=False, nan=0.0)
+        return np.clip(v, 0.0, 1.0, out=v), clipped
+
+
+def _parse_kv(text: str, where: str) -> dict:
+    out = {}
+    for item in filter(None, text.split(",")):
+        if "=" not in item:
+            raise AvstimError(f"display profile {where}: {item!r} is not KEY=VALUE (e.g. L_W=100)")
+        k, v = item.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def _read_lut(path: Path, where: str):
     import colour
 
-    if display not in DISPLAYS:
-        raise AvstimError(f"display profile {display!r} is not known; valid: {', '.join(DISPLAYS)}")
-    x = np.asarray(rgb, dtype=np.float64) / float(white)
-    clipped = float(np.mean((x > 1.0).any(axis=-1)))
-    v = colour.cctf_encoding(np.clip(x, 0.0, 1.0), function="sRGB")
+    if not path.is_file():
+        raise AvstimError(f"display profile {where}: LUT file {path} not found; pass the measured LUT "
+                          "(rows 'V L' or 'V R G B', or a .spi1d/.cube/.csp 1D LUT)")
+    if path.suffix.lower() in (".csv", ".txt", ".tsv", ".dat", ""):
+        try:
+            rows = np.loadtxt(path, delimiter="," if path.suffix.lower() == ".csv" else None, comments="#", ndmin=2)
+        except ValueError as exc:
+            raise AvstimError(f"{path}: not a table of numbers ({exc}); expected rows 'V L' or 'V R G B'") from None
+        if rows.shape[1] not in (2, 4) or len(rows) < 2:
+            raise AvstimError(f"{path}: {rows.shape[1]} columns x {len(rows)} rows; expected >= 2 rows of 'V L' "
+                              "or 'V R G B'")
+        V, L = rows[:, 0], rows[:, 1:]
+        if V.max() > 1.0:
+            V = V / V.max()
+        if np.any(np.diff(V) <= 0) or np.any(np.diff(L, axis=0) <= 0):
+            raise AvstimError(f"{path}: code values and luminances must both increase monotonically")
+        if L.shape[1] == 1:
+            return colour.LUT1D(L[:, 0], name=path.name, domain=np.array([V[0], V[-1]])) if np.allclose(
+                np.diff(V), np.diff(V)[0]) else _irregular(V, L[:, 0], path)
+        if np.allclose(np.diff(V), np.diff(V)[0]):
+            return colour.LUT3x1D(L, name=path.name, domain=np.array([[V[0]] * 3, [V[-1]] * 3]))
+        return _irregular(V, L, path)
+    try:
+        lut = colour.read_LUT(str(path))
+    except Exception as exc:  # noqa: BLE001 - colour raises many types for unreadable files
+        raise AvstimError(f"{path}: colour-science cannot read it as a LUT ({exc})") from None
+    if not isinstance(lut, (colour.LUT1D, colour.LUT3x1D)):
+        raise AvstimError(f"{path}: is a {type(lut).__name__}; a display EOTF must be a 1D LUT")
+    return lut
+
+
+def _irregular(V, L, path):
+    """Resample an irregularly sampled measurement onto a regular 1024-point LUT."""
+    import colour
+
+    grid = np.linspace(V[0], V[-1], 1024)
+    if L.ndim == 1:
+        return colour.LUT1D(np.interp(grid, V, L), name=path.name, domain=np.array([V[0], V[-1]]))
+    table = np.stack([np.interp(grid, V, L[:, i]) for i in range(3)], -1)
+    return colour.LUT3x1D(table, name=path.name, domain=np.array([[V[0]] * 3, [V[-1]] * 3]))
+
+
+def display_profile(spec) -> DisplayProfile:
+    """Parse a display profile: a :class:`DisplayProfile`, a name with ``:KEY=VALUE,...``
+    options, ``lut:PATH``, a dict, or a ``.json`` file (see the module docstring)."""
+    if isinstance(spec, DisplayProfile):
+        return spec
+    where = repr(spec)
+    if isinstance(spec, (str, os.PathLike)) and str(spec).lower().endswith(".json"):
+        p = Path(spec)
+        if not p.is_file():
+            raise AvstimError(f"display profile {p}: file not found; pass a JSON file or one of {', '.join(DISPLAYS)}")
+        try:
+            spec = json.loads(p.read_text())
+        except ValueError as exc:
+            raise AvstimError(f"display profile {p}: not JSON ({exc})") from None
+        if not isinstance(spec, dict):
+            raise AvstimError(f"display profile {p}: expected a JSON object with a 'profile' key")
+        if spec.get("lut") and not Path(spec["lut"]).is_absolute():
+            spec["lut"] = str(p.parent / spec["lut"])
+    if isinstance(spec, dict):
+        opts = {k: v for k, v in spec.items() if k != "profile"}
+        name = str(spec.get("profile", ""))
+    else:
+        text = str(spec)
+        name, _, rest = text.partition(":")
+        if name == "lut":
+            opts = {"lut": rest}
+        else:
+            opts = _parse_kv(rest, where)
+    name = name.lower()
+    if name not in DISPLAYS:
+        raise AvstimError(f"display profile {where} is not known; valid: srgb, bt1886[:L_W=..,L_B=..], "
+                          "gamma:a=..,b=..,k=..,gamma=.., lut:PATH, or a .json file")
+
+    def num(key, default):
+        v = opts.pop(key, default)
+        try:
+            v = float(v)
+        except (TypeError, ValueError):
+            raise AvstimError(f"display profile {where}: {key}={v!r} is not a number") from None
+        if not np.isfinite(v) or v < 0:
+            raise AvstimError(f"display profile {where}: {key}={v!r} must be a finite number >= 0")
+        return v
+
+    if name == "srgb":
+        prof = DisplayProfile("srgb", L_W=num("L_W", 80.0), L_B=num("L_B", 0.0))
+    elif name == "bt1886":
+        prof = DisplayProfile("bt1886", L_W=num("L_W", 100.0), L_B=num("L_B", 0.0))
+        if prof.L_B >= prof.L_W:
+            raise AvstimError(f"display profile {where}: L_B={prof.L_B} must be below L_W={prof.L_W}")
+    elif name == "gamma":
+        missing = [k for k in ("a", "b", "k", "gamma") if k not in opts]
+        if missing:
+            raise AvstimError(f"display profile {where}: missing {', '.join(missing)}; the PsychoPy model "
+                              "L = a + (b + k V)^gamma needs a, b, k and gamma (per gun: R/G/B)")
+        g = {k: _per_gun(opts.pop(k), k, where) for k in ("a", "b", "k", "gamma")}
+        if np.any(g["k"] <= 0) or np.any(g["gamma"] <= 0):
+            raise AvstimError(f"display profile {where}: k and gamma must be positive")
+        import colour
+
+        L_max = g["a"] + colour.gamma_function(g["b"] + g["k"], g["gamma"])
+        prof = DisplayProfile("gamma", gamma=g, _L_max=L_max)
+        prof.L_W, prof.L_B = float(L_max.sum()), float((g["a"] + colour.gamma_function(
+            np.clip(g["b"], 0, None), g["gamma"])).sum())
+    else:  # lut
+        path = Path(str(opts.pop("lut", "") or ""))
+        if not str(path) or str(path) == ".":
+            raise AvstimError(f"display profile {where}: give the file, as lut:PATH")
+        lut = _read_lut(path, where)
+        table = np.asarray(lut.table, float)
+        lo, hi = (table[0], table[-1]) if table.ndim == 2 else (np.full(3, table[0]), np.full(3, table[-1]))
+        prof = DisplayProfile("lut", lut_path=str(path.resolve()), _lut=lut, _L_max=np.asarray(hi, float))
+        prof._L_min = np.asarray(lo, float)
+        prof.L_W = float(prof._L_max.sum() if table.ndim == 2 else prof._L_max[0])
+        prof.L_B = float(prof._L_min.sum() if table.ndim == 2 else prof._L_min[0])
+    opts.pop("L_W", None) if name in ("gamma", "lut") else None
+    if opts:
+        raise AvstimError(f"display profile {where}: unknown option(s) {', '.join(opts)}")
+    return prof
+
+
+def to_display(rgb: np.ndarray, *, white: float, display="srgb", bits: int = 8):
+    """Display values from linear RGB (H, W, 3): scale so that ``white`` (the radiance of a
+    reference white card) maps to display white, then the display's inverse EOTF.
+
+    ``display``: a profile name/spec or :class:`DisplayProfile`; ``bits``: 8, 10 or 16.
+    Returns (uint8 (bits=8) or uint16 array (H, W, 3), fraction of clipped pixels).
+    """
+    if bits not in BITS:
+        raise AvstimError(f"display bit depth {bits!r} is not supported; use one of {', '.join(map(str, BITS))}")
+    if not (np.isfinite(white) and white > 0):
+        raise AvstimError(f"reference white {white!r} must be a positive number")
+    prof = display_profile(display)
+    v, clipped = prof.encode(np.asarray(rgb, dtype=np.float64) * (1.0 / float(white)))  # a new array
     top = (1 << bits) - 1
     dtype = np.uint8 if bits <= 8 else np.uint16
-    return np.round(v * top).astype(dtype), clipped
+    v *= top
+    return np.rint(v, out=v).astype(dtype), clipped

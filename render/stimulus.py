@@ -20,7 +20,7 @@ import numpy as np
 from render import backend
 from render.errors import AvstimError
 from render.frames import FaceRenderer, frame_seed
-from render.output import to_display, write_exr
+from render.output import publish, to_display, write_exr
 from render.video import PRESETS as VIDEO_PRESETS
 from render.video import StimulusWriter
 from scans.facemodel import FaceModel, grid_to_model
@@ -58,9 +58,15 @@ def mode_weights(track, face: FaceModel) -> np.ndarray:
 def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, face=None,
                     scene: str = "perception", width: int | None = None, height: int | None = None,
                     spp: int | None = None, fps: float = 25.0, preset: str = "playback",
-                    display: str = "srgb", exr: bool = True, progress: bool = True,
-                    extra_meta: dict | None = None) -> dict:
-    """Render one stimulus; returns the sidecar dict (also written as ``<stem>.json``)."""
+                    display="srgb", bits: int = 8, exr: bool = True, progress: bool = True,
+                    materials_opts: dict | None = None, extra_meta: dict | None = None) -> dict:
+    """Render one stimulus; returns the sidecar dict (also written as ``<stem>.json``).
+
+    display : a display profile (see :func:`render.output.display_profile`); bits : 8, 10, 16;
+    materials_opts : per-job material options for :class:`render.frames.FaceRenderer`
+    (e.g. ``{"skin": "subsurface"}``).
+    """
+    from render.output import BITS, display_profile
     from estimation.audio import load_audio
     from estimation.track import FaceTrack
 
@@ -74,6 +80,9 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
             raise AvstimError(f"{name} is {v}; it must be a positive integer")
     if not (fps > 0):
         raise AvstimError(f"--fps is {fps}; it must be positive")
+    if bits not in BITS:
+        raise AvstimError(f"--bits is {bits}; use one of {', '.join(map(str, BITS))}")
+    profile = display_profile(display)
     spec = presets.get(scene, width=width, height=height, spp=spp, fps=float(fps))
     audio, sr = load_audio(audio_path)
     n_frames = int(round(fps * len(audio) / sr))
@@ -98,47 +107,50 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
                               f"audio {audio_path.name} needs {n_frames} ({len(audio) / sr:.3f} s); "
                               "make the track from the same audio")
     face_model = _load_face(face)
+    if face is not None and not isinstance(face, FaceModel):
+        face_model.provenance.setdefault("source", str(face))
     weights = mode_weights(track, face_model)[:n_frames]
     poses = track.head_pose[:n_frames]
+    for name, arr in (("face PCs", weights), ("head pose", poses)):
+        if not np.isfinite(arr).all():
+            raise AvstimError(f"{track_src}: the track's {name} hold NaN/inf; re-estimate or repair the track")
+    if spec["width"] % 2 or spec["height"] % 2:
+        raise AvstimError(f"--size {spec['width']}x{spec['height']}: width and height must be even "
+                          "(the video codecs subsample chroma by 2)")
+    base_dir = Path(face).parent if isinstance(face, (str, os.PathLike)) else None
+    # builds the scene: validates materials/textures before anything is written
+    renderer = FaceRenderer(face_model, spec, materials=materials_opts, base_dir=base_dir)
 
     # outputs (temp names until complete)
     out_dir.mkdir(parents=True, exist_ok=True)
-    video_path = out_dir / f"{stem}.mp4"
+    video_path = out_dir / f"{stem}.{VIDEO_PRESETS[preset].container}"
     sidecar_path = out_dir / f"{stem}.json"
     exr_dir = out_dir / f"{stem}_exr"
     inputs = {"audio": str(audio_path), "audio_sha256": sha256_file(audio_path), "track": track_src,
-              "face": face_model.provenance.get("source", str(face)), "scene": spec}
+              "face": face_model.provenance.get("source", str(face)), "scene": spec,
+              "materials": renderer.material_summary, "display": profile.describe(), "bits": bits}
     inputs_sha = hashlib.sha256(json.dumps(inputs, sort_keys=True, default=str).encode()).hexdigest()
-    renderer = FaceRenderer(face_model, spec)
     white = float(presets.reference_white(spec).mean())
-    tmp_exr = Path(tempfile.mkdtemp(prefix=f".tmp-{stem}_exr-", dir=out_dir)) if exr else None
     writer = StimulusWriter(video_path, width=spec["width"], height=spec["height"], fps=fps,
-                            audio=audio, sample_rate=sr, preset=preset, display=display)
-    clipped = []
-    t_render = 0.0
+                            audio=audio, sample_rate=sr, preset=preset, display=profile, bits=bits)
+    tmp_exr = Path(tempfile.mkdtemp(prefix=f".tmp-{stem}_exr-", dir=out_dir)) if exr else None
+    sink = FrameSink(writer, white=white, display=profile, bits=bits, exr_dir=tmp_exr, fps=fps,
+                     inputs_sha256=inputs_sha)
     try:
-        from tqdm import tqdm
-
-        for i in tqdm(range(n_frames), desc=f"render {stem}", unit="frame", disable=not progress):
-            t0 = time.time()
-            img = renderer.render(renderer.posed_vertices(weights[i], poses[i]), seed=frame_seed(stem, i))
-            t_render += time.time() - t0
-            if tmp_exr is not None:
-                write_exr(tmp_exr / f"{i:06d}.exr", img, frame=i, fps=fps, inputs_sha256=inputs_sha)
-            rgb8, clip = to_display(img, white=white, display=display)
-            clipped.append(clip)
-            writer.add_frame(rgb8)
+        timing = run_frames(renderer, n_frames, lambda i: renderer.posed_vertices(weights[i], poses[i]),
+                            lambda i: frame_seed(stem, i), sink, desc=f"render {stem}", progress=progress)
         writer.finish()
     except BaseException:
         writer.abort()
         if tmp_exr is not None:
             shutil.rmtree(tmp_exr, ignore_errors=True)
         raise
+    clipped = sink.clipped
     outputs = {video_path.name: sha256_file(video_path)}
     if tmp_exr is not None:
         if exr_dir.exists():
             shutil.rmtree(exr_dir)
-        os.replace(tmp_exr, exr_dir)
+        publish(tmp_exr, exr_dir)
         for p in sorted(exr_dir.iterdir()):
             outputs[f"{exr_dir.name}/{p.name}"] = sha256_file(p)
     info = backend.info()
@@ -153,10 +165,14 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
         "spp": spec["spp"], "resolution": [spec["width"], spec["height"]], "fps": fps,
         "frame_count": n_frames,
         "audio_sample_rate": sr, "audio_samples": int(len(audio)),
-        "video_preset": preset, "display": display,
+        "video_preset": preset, "video": video_path.name, "display": profile.describe(),
+        "display_spec": profile.spec(), "bits": bits,
+        "reference_white": white,
+        "frame_sha256": writer.frame_sha256,
         "seeds": {"rule": "sha256(stem \\0 frame)[:4] little-endian & 0x7fffffff", "stem": stem},
         "clipped_fraction_max": float(max(clipped)) if clipped else 0.0,
-        "seconds": {"total": time.time() - t_start, "mi_render": t_render},
+        "clipped_fraction_mean": float(np.mean(clipped)) if clipped else 0.0,
+        "seconds": {"total": time.time() - t_start, **timing},
         "outputs": outputs,
     }
     if extra_meta:
@@ -164,9 +180,80 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=out_dir)
     with os.fdopen(fd, "w") as f:
         json.dump(sidecar, f, indent=1, default=str)
-    os.replace(tmp, sidecar_path)
+    publish(tmp, sidecar_path)
     log.info("wrote %s (%d frames) in %.1f s", video_path, n_frames, time.time() - t_start)
     return sidecar
+
+
+class FrameSink:
+    """Per-frame outputs of the loop: EXR (optional), display conversion, encode.  Called
+    in frame order; keeps its own timings and clipped fractions."""
+
+    def __init__(self, writer: StimulusWriter, *, white: float, display, bits: int, exr_dir: Path | None,
+                 fps: float, inputs_sha256: str):
+        self.writer, self.white, self.display, self.bits = writer, white, display, bits
+        self.exr_dir, self.fps, self.inputs_sha256 = exr_dir, fps, inputs_sha256
+        self.clipped: list[float] = []
+        self.seconds = {"exr": 0.0, "display": 0.0, "encode": 0.0}
+
+    def __call__(self, i: int, img: np.ndarray) -> None:
+        t0 = time.perf_counter()
+        if self.exr_dir is not None:
+            write_exr(self.exr_dir / f"{i:06d}.exr", img, frame=i, fps=self.fps, inputs_sha256=self.inputs_sha256)
+        t1 = time.perf_counter()
+        frame, clip = to_display(img, white=self.white, display=self.display, bits=self.bits)
+        self.clipped.append(clip)
+        t2 = time.perf_counter()
+        self.writer.add_frame(frame)
+        t3 = time.perf_counter()
+        for k, dt in (("exr", t1 - t0), ("display", t2 - t1), ("encode", t3 - t2)):
+            self.seconds[k] += dt
+
+
+def run_frames(renderer: FaceRenderer, n_frames: int, vertices, seed, sink, *, desc: str = "render",
+               progress: bool = False) -> dict:
+    """The frame loop: for i in range(n_frames): set ``vertices(i)`` (N, 3) (+ ``params.update()``),
+    ``mi.render`` with ``seed(i)``, then ``sink(i, image)``.
+
+    Returns seconds per phase, wall clock (``update``, ``mi_render``, ``outputs``, ``loop``) and
+    process CPU time (``cpu_update``, ``cpu_mi_render``, ``cpu_outputs``; robust on a shared
+    machine), plus the sink's own ``exr``/``display``/``encode`` wall times.
+    (Measured: running the sink on a worker thread while the next frame renders did not
+    shorten frames on 2 cores — the GIL-holding EXR writer slowed the vertex update — so the
+    loop is serial.)
+    """
+    from tqdm import tqdm
+
+    keys = ("update", "mi_render", "outputs")
+    t = {k: 0.0 for k in keys} | {f"cpu_{k}": 0.0 for k in keys}
+    t_loop = time.perf_counter()
+    for i in tqdm(range(n_frames), desc=desc, unit="frame", disable=not progress):
+        w0, c0 = time.perf_counter(), time.process_time()
+        renderer.set_vertices(vertices(i))
+        w1, c1 = time.perf_counter(), time.process_time()
+        img = renderer.render_current(seed(i))
+        w2, c2 = time.perf_counter(), time.process_time()
+        sink(i, img)
+        w3, c3 = time.perf_counter(), time.process_time()
+        for k, (wa, wb, ca, cb) in zip(keys, ((w0, w1, c0, c1), (w1, w2, c1, c2), (w2, w3, c2, c3))):
+            t[k] += wb - wa
+            t[f"cpu_{k}"] += cb - ca
+    t["loop"] = time.perf_counter() - t_loop
+    t.update(getattr(sink, "seconds", {}))
+    return t
+
+
+def display_frames_from_exr(sidecar: dict, out_dir: Path):
+    """Re-derive the display frames (H, W, 3) from a stimulus's EXR frames and the sidecar's
+    display profile, reference white and bit depth (for ``verify`` of an archive)."""
+    from render.output import read_exr
+
+    out_dir = Path(out_dir)
+    names = sorted(k for k in sidecar.get("outputs", {}) if k.endswith(".exr"))
+    for name in names:
+        rgb, _ = read_exr(out_dir / name)
+        yield to_display(rgb, white=sidecar["reference_white"], display=sidecar["display_spec"],
+                         bits=int(sidecar.get("bits", 8)))[0]
 
 
 def _load_face(face) -> FaceModel:
@@ -176,4 +263,17 @@ def _load_face(face) -> FaceModel:
         return load_default_face()
     if isinstance(face, FaceModel):
         return face
-    return FaceModel.load(face)
+    model = FaceModel.load(face)
+    # optional texture fields (per-vertex 'uv' (N, 2), 'textures' JSON {kind: path}) when the
+    # face model's loader does not already provide them
+    if getattr(model, "uv", None) is None or getattr(model, "textures", None) is None:
+        with np.load(face, allow_pickle=False) as z:
+            if getattr(model, "uv", None) is None and "uv" in z.files:
+                model.uv = np.asarray(z["uv"], dtype=np.float64)
+            if getattr(model, "textures", None) is None and "textures" in z.files:
+                try:
+                    model.textures = dict(json.loads(str(z["textures"])))
+                except (ValueError, TypeError):
+                    raise AvstimError(f"{face}: field 'textures' is not a JSON object "
+                                      '{"albedo": PATH, "specular": PATH, "normal": PATH}') from None
+    return model

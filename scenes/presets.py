@@ -35,10 +35,20 @@ def _light(name, position, size_mm, radiance, target=(0.0, -40.0, 0.0)):
 
 _BASE = {
     "width": 320, "height": 240, "spp": 16, "fps": 25.0,
-    "max_depth": 5, "sampler": "stratified",
+    # Sampler and emitter-sampling defaults from benchmarks/render_vs_cycles.py (head scene,
+    # 160x120, RMSE vs a 1024-spp reference, llvm_ad_rgb, 2026-12-14): at 16 spp RMSE was
+    # independent 0.052, stratified 0.022, ldsampler 0.019, multijitter 0.017 (0.016 with the
+    # ambient's sampling weight at 0.1); CPU time to reach the independent sampler's 64-spp
+    # error: multijitter 0.18-0.19x, stratified 0.28x.  multijitter also takes any spp
+    # (stratified/ldsampler round to squares / powers of 2).  16 spp multijitter has lower
+    # error than 64 spp independent, hence spp 16.
+    "max_depth": 5, "sampler": "multijitter",
     "camera": {"distance_mm": 700.0, "focal_mm": 85.0, "target": [0.0, -38.0, 0.0], "height_mm": 0.0},
     "background": {"reflectance": [0.18, 0.18, 0.18], "distance_mm": 450.0, "size_mm": 4000.0},
     "environment": 0.02,  # dim uniform ambient (room bounce), relative radiance
+    # share of next-event (emitter) samples spent on the dim ambient, relative to the area lights
+    # (Mitsuba's emitter 'sampling_weight'); see benchmarks/render_vs_cycles.py
+    "environment_sampling_weight": 0.1,
 }
 
 PRESETS = {
@@ -157,7 +167,8 @@ def mitsuba_dict(spec: dict, shapes: dict, *, mi) -> dict:
             "film": {"type": "hdrfilm", "width": int(spec["width"]), "height": int(spec["height"]),
                      "rfilter": {"type": "box"}, "pixel_format": "rgb"},
         },
-        "environment": {"type": "constant", "radiance": {"type": "rgb", "value": [float(spec["environment"])] * 3}},
+        "environment": {"type": "constant", "radiance": {"type": "rgb", "value": [float(spec["environment"])] * 3},
+                        "sampling_weight": float(spec.get("environment_sampling_weight", 1.0))},
     }
     for light in spec["lights"]:
         p, _, _, _ = _rect_frame(light)

@@ -8,19 +8,12 @@ from render.cli import main
 
 
 def _track(tmp_path, speech_wav, *, n_frames=None, nan=False, name="t.npz"):
-    import soundfile as sf
+    """A synthetic track (the face model's markers moving) saved as .npz; 30 frames = 1.2 s."""
+    from render_helpers import save_track, synthetic_track
+    from scans.default_face import load_default_face
 
-    from estimation.pipeline import estimate_track
-
-    x, sr = sf.read(speech_wav)
-    tr = estimate_track(x, sr, fps=25.0, n_frames=n_frames)
-    if nan:
-        tr.face_pcs[3, 1] = np.nan
-        p = tmp_path / name
-        np.savez(p, fps=tr.fps, face_pcs=tr.face_pcs, head_pose=tr.head_pose, pca_mean=tr.pca_mean,
-                 pca_basis=tr.pca_basis, marker_names=np.array(tr.marker_names))
-        return p
-    return tr.save(tmp_path / name)
+    tr = synthetic_track(load_default_face(), n_frames or 30)
+    return save_track(tr, tmp_path / name, nan_at=(3, 1) if nan else None)
 
 
 def _run(capsys, argv):
@@ -52,6 +45,63 @@ def test_render_bad_input(tmp_path, capsys, speech_wav, name, args, match):
     rc, err = _run(capsys, ["render", *argv, "--size", "32x24", "--out", str(out)])
     assert rc == 2
     assert len(err) == 1 and err[0].startswith("avstim: error:")
+    assert re.search(match, err[0]), err[0]
+    assert not out.exists() or list(out.iterdir()) == []
+
+
+def _face_file(tmp_path, face, *, drop_vertex=False, texture=None):
+    import copy
+    import dataclasses
+
+    f = copy.copy(face)
+    if texture is not None:  # scans.facemodel's optional uv + albedo texture fields
+        v = face.vertices
+        f = dataclasses.replace(face, uv=(v[:, :2] - v[:, :2].min(0)) / np.ptp(v[:, :2], 0), texture=texture)
+    if drop_vertex:
+        f.modes = face.modes[:, :-1]  # basis for one vertex fewer than the mesh
+    return f.save(tmp_path / "face.npz")
+
+
+def _synthetic(tp, face, **kw):
+    from render_helpers import save_track, synthetic_track
+
+    return save_track(synthetic_track(face, 30), tp / "t.npz", **kw)
+
+
+# acceptance: each a one-line error naming the input, exit 2, no partial outputs (synthetic tracks: no
+# dependence on the estimation models)
+ACCEPTANCE = [
+    ("face vertex count vs basis", lambda tp, wav, face: ["--face", str(_face_file(tp, face, drop_vertex=True))],
+     r"face\.npz.*'modes'.*vertices"),
+    ("track with NaN", lambda tp, wav, face: ["--track", str(_synthetic(tp, face, nan_at=(3, 1)))],
+     r"t\.npz.*face_pcs.*NaN"),
+    ("missing texture", lambda tp, wav, face: ["--face", str(_face_file(tp, face, texture="skin.png"))],
+     r"albedo texture .*skin\.png not found"),
+    ("unknown display profile", lambda tp, wav, face: ["--display", "cinema"], r"display profile 'cinema' is not known"),
+    ("zero width", lambda tp, wav, face: ["--size", "0x24"], r"--size width is 0"),
+    ("zero height", lambda tp, wav, face: ["--size", "32x0"], r"--size height is 0"),
+    ("zero spp", lambda tp, wav, face: ["--spp", "0"], r"--spp is 0"),
+    ("bad bits", lambda tp, wav, face: ["--bits", "12"], r"--bits is 12"),
+    ("unknown preset", lambda tp, wav, face: ["--preset", "webm"], r"'webm' is not known; valid: archive, playback, prores"),
+    ("odd size", lambda tp, wav, face: ["--size", "33x24"], r"33x24.*even"),
+    ("unknown skin mode", lambda tp, wav, face: ["--skin", "wax"], r"skin mode 'wax'"),
+]
+
+
+@pytest.mark.parametrize("name,args,match", ACCEPTANCE, ids=[c[0] for c in ACCEPTANCE])
+def test_render_bad_input_acceptance(tmp_path, capsys, speech_wav, face, name, args, match):
+    import re
+
+    out = tmp_path / "out"
+    argv = args(tmp_path, speech_wav, face)
+    if "--track" not in argv:
+        argv += ["--track", str(_synthetic(tmp_path, face))]
+    for opt, default in (("--spp", "1"), ("--size", "32x24")):
+        if opt not in argv:
+            argv += [opt, default]
+    rc, err = _run(capsys, ["render", "--audio", str(speech_wav), *argv, "--out", str(out), "--quiet"])
+    assert rc == 2, err
+    assert len(err) == 1 and err[0].startswith("avstim: error:"), err
     assert re.search(match, err[0]), err[0]
     assert not out.exists() or list(out.iterdir()) == []
 

@@ -106,3 +106,92 @@ def test_odd_size_rejected(tmp_path):
 
     with pytest.raises(AvstimError, match="must be even"):
         StimulusWriter(tmp_path / "a.mp4", width=63, height=48, fps=FPS, audio=_audio(1), sample_rate=SR)
+
+
+# ---------------------------------------------------------------- presets: archive, playback, prores
+def _frames_bits(n, bits):
+    rng = np.random.default_rng(bits)
+    dtype = np.uint8 if bits == 8 else np.uint16
+    return [rng.integers(0, 1 << bits, (H, W, 3)).astype(dtype) for _ in range(n)]
+
+
+def _write_preset(path, frames, audio, preset, bits):
+    w = StimulusWriter(path, width=W, height=H, fps=FPS, audio=audio, sample_rate=SR, preset=preset, bits=bits)
+    for f in frames:
+        w.add_frame(f)
+    w.finish()
+    return w
+
+
+SUFFIX = {"archive": "mkv", "playback": "mp4", "prores": "mov"}
+CODECS = {"archive": ("ffv1", "flac"), "playback": ("h264", "flac"), "prores": ("prores", "pcm_s16le")}
+
+
+@pytest.mark.parametrize("preset", ["archive", "playback", "prores"])
+@pytest.mark.parametrize("bits", [8, 10, 16])
+def test_every_preset_verifies(tmp_path, preset, bits):
+    n = 20
+    frames = _frames_bits(n, bits)
+    p = tmp_path / f"s.{SUFFIX[preset]}"
+    w = _write_preset(p, frames, _audio(n), preset, bits)
+    problems, facts = verify(p, audio_samples=len(_audio(n)), sample_rate=SR, fps=FPS,
+                             reference=frames if preset == "archive" else None)
+    assert problems == [], problems
+    assert (facts["vcodec"], facts["acodec"]) == CODECS[preset]
+    assert facts["frames"] == n and facts["audio_samples"] == len(_audio(n))
+    assert facts["color_primaries"] == 1 and facts["color_trc"] == 13
+    if preset == "archive":
+        assert facts["bit_exact"] is True and facts["colorspace"] == 0  # RGB planes
+        # the sidecar's per-frame digests work as the reference too
+        assert verify(p, audio_samples=len(_audio(n)), sample_rate=SR, reference=w.frame_sha256)[0] == []
+    if preset == "prores":
+        with av.open(str(p)) as c:
+            assert c.streams.video[0].codec_context.profile == "4444"
+
+
+def test_archive_not_bit_exact_fails(tmp_path):
+    n = 10
+    frames = _frames_bits(n, 8)
+    p = tmp_path / "a.mkv"
+    _write_preset(p, frames, _audio(n), "archive", 8)
+    changed = [f.copy() for f in frames]
+    changed[4][3, 5, 1] ^= 1  # one code value in one pixel
+    problems, facts = verify(p, audio_samples=len(_audio(n)), sample_rate=SR, reference=changed)
+    assert any("archive frame 4 differs" in m for m in problems) and facts["bit_exact"] is False
+    problems, _ = verify(p, audio_samples=len(_audio(n)), sample_rate=SR)
+    assert any("no reference frames" in m for m in problems)
+
+
+@pytest.mark.parametrize("preset", ["archive", "playback", "prores"])
+def test_every_preset_dropped_frame_and_shifted_audio_fail(tmp_path, preset):
+    n = 20
+    frames = _frames_bits(n, 8)
+    audio = _audio(n)
+    p = tmp_path / f"drop.{SUFFIX[preset]}"
+    _write_preset(p, frames[:-1], audio, preset, 8)
+    problems, _ = verify(p, audio_samples=len(audio), sample_rate=SR, reference=frames if preset == "archive" else None)
+    assert any(f"video has {n - 1} frames" in m for m in problems), problems
+    p = tmp_path / f"shift.{SUFFIX[preset]}"
+    shifted = np.concatenate([np.zeros(SR // FPS), audio])  # audio late by one frame
+    _write_preset(p, frames, shifted, preset, 8)
+    problems, _ = verify(p, audio_samples=len(audio), sample_rate=SR, reference=frames if preset == "archive" else None)
+    assert any("audio has" in m and "+1.00 frames" in m for m in problems), problems
+
+
+def test_wrong_frame_dtype_rejected(tmp_path):
+    from render.errors import AvstimError
+
+    w = StimulusWriter(tmp_path / "a.mkv", width=W, height=H, fps=FPS, audio=_audio(1), sample_rate=SR,
+                       preset="archive", bits=16)
+    with pytest.raises(AvstimError, match="expected uint16"):
+        w.add_frame(_frames(1)[0])
+    w.abort()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_unknown_preset(tmp_path):
+    from render.errors import AvstimError
+
+    with pytest.raises(AvstimError, match="'webm' is not known; valid: archive, playback, prores"):
+        StimulusWriter(tmp_path / "a.webm", width=W, height=H, fps=FPS, audio=_audio(1), sample_rate=SR,
+                       preset="webm")
