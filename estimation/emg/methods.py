@@ -1,0 +1,33 @@
+"""Named EMG -> face estimators behind one dispatcher.
+
+* ``"ar2"``: paper Eq. 1, linear ARX(2) by least squares (:class:`estimation.emg.ar2.AR2`);
+* ``"recurrent-nn"``: paper Eq. 2 with the paper's inputs (y_{n-1}, y_{n-2}, e_{n-1}),
+  sigmoid network, noise-augmented multi-step training (:class:`estimation.emg.rnn.RecurrentNN`);
+* ``"recurrent-nn-ctx"`` (default): the same network fed a wider EMG window, frames
+  n+2 ... n-6 (EMG precedes the movement it drives, so past frames matter most; the
+  two look-ahead frames make it an offline estimator), 32 hidden units, 300 L-BFGS
+  iterations, training windows every 6 frames.
+"""
+
+from __future__ import annotations
+
+from render.errors import AvstimError
+
+EMG_METHODS = ("ar2", "recurrent-nn", "recurrent-nn-ctx")
+DEFAULT_EMG_METHOD = "recurrent-nn-ctx"
+CTX_LAGS = (-2, -1, 0, 1, 2, 3, 4, 5, 6)
+
+
+def make_emg_estimator(method: str | None = None, **kw):
+    """Unfitted EMG estimator for ``method`` (default :data:`DEFAULT_EMG_METHOD`)."""
+    from .ar2 import AR2
+    from .rnn import RecurrentNN
+
+    method = DEFAULT_EMG_METHOD if method is None else method
+    if method == "ar2":
+        return AR2(**kw)
+    if method == "recurrent-nn":
+        return RecurrentNN(**kw)
+    if method == "recurrent-nn-ctx":
+        return RecurrentNN(**{"emg_lags": CTX_LAGS, "n_hidden": 32, "max_iter": 300, "stride": 6, **kw})
+    raise AvstimError(f"EMG method '{method}' is unknown; choose one of: {', '.join(EMG_METHODS)}")

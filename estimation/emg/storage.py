@@ -1,0 +1,121 @@
+"""Storage of the fitted EMG estimators and their face PCA as small ``.npz`` files.
+
+Same idea as :mod:`estimation.models` (no pickle): each file holds ``format``
+(``"avstim-emg-estimator/1"``), ``class``, ``params`` (json of ``get_params()``),
+``meta`` (json: method, preprocessing settings, channels, fps, training ids) and one
+array per learned attribute, keyed ``state__<name>``.
+
+A model set is a folder with ``emg_pca.npz`` and ``emg_<method>.npz`` per method.
+Shipped sets (``estimation/emg/models/``): the folder itself (trained on all 400
+grid_s1_emg utterances; used by ``track_from_emg``) and ``split/`` (trained on the
+first 80 % of the sha1-sorted ids; used by ``evaluate-emg`` on the remaining 20 %).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from render.errors import AvstimError
+
+EMG_MODEL_FORMAT = "avstim-emg-estimator/1"
+EMG_MODELS_DIR = Path(__file__).resolve().parent / "models"
+RETRAIN_HINT = ("retrain with 'avstim estimate train' (EMG models: python -c \"from estimation.emg.train import "
+                "train_all_emg; train_all_emg('../shared/data/grid_s1_emg', 'estimation/emg/models')\")")
+
+
+def _classes() -> dict:
+    from ..pca import FacePCA
+    from .ar2 import AR2
+    from .rnn import RecurrentNN
+
+    return {c.__name__: c for c in (FacePCA, AR2, RecurrentNN)}
+
+
+def _jsonable(v):
+    if isinstance(v, (tuple, list)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def save_emg_model(estimator, path, *, meta: dict | None = None) -> Path:
+    """Write a fitted estimator (or FacePCA) to ``path`` atomically (temp file + os.replace)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {f"state__{k}": np.asarray(v) for k, v in estimator.state().items()}
+    arrays["format"] = np.array(EMG_MODEL_FORMAT)
+    arrays["class"] = np.array(type(estimator).__name__)
+    arrays["params"] = np.array(json.dumps({k: _jsonable(v) for k, v in estimator.get_params().items()}))
+    arrays["meta"] = np.array(json.dumps(_jsonable(meta or {})))
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=path.parent)
+    os.close(fd)
+    try:
+        np.savez_compressed(tmp, **arrays)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_emg_model(path):
+    """Read a file written by :func:`save_emg_model`; ``meta`` is set as ``.meta``."""
+    path = Path(path)
+    if not path.is_file():
+        raise AvstimError(f"{path}: EMG model file not found; {RETRAIN_HINT}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except Exception as exc:  # noqa: BLE001
+        raise AvstimError(f"{path}: not a readable EMG model file ({exc.__class__.__name__}); {RETRAIN_HINT}") from None
+    if str(data.get("format", "")) != EMG_MODEL_FORMAT:
+        raise AvstimError(f"{path}: field 'format' is {str(data.get('format', 'missing'))!r}, expected "
+                          f"{EMG_MODEL_FORMAT!r}; {RETRAIN_HINT}")
+    classes = _classes()
+    cls_name = str(data["class"])
+    if cls_name not in classes:
+        raise AvstimError(f"{path}: field 'class' names unknown estimator {cls_name!r}; {RETRAIN_HINT}")
+    params = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(str(data["params"])).items()}
+    est = classes[cls_name](**params)
+    est.set_state({k[len("state__"):]: v for k, v in data.items() if k.startswith("state__")})
+    est.meta = json.loads(str(data["meta"]))
+    return est
+
+
+def emg_model_path(method: str, models_dir=None) -> Path:
+    return Path(models_dir or EMG_MODELS_DIR) / f"emg_{method}.npz"
+
+
+def emg_pca_path(models_dir=None) -> Path:
+    return Path(models_dir or EMG_MODELS_DIR) / "emg_pca.npz"
+
+
+@functools.lru_cache(maxsize=16)
+def _cached(path: str, mtime: float):
+    return load_emg_model(path)
+
+
+def load_cached(path) -> object:
+    path = Path(path)
+    if not path.is_file():
+        raise AvstimError(f"{path}: EMG model file not found; {RETRAIN_HINT}")
+    return _cached(str(path), path.stat().st_mtime)
+
+
+def load_emg_set(methods, models_dir=None) -> dict:
+    """``{"pca": FacePCA, "methods": {name: estimator}}`` from a model-set folder."""
+    from .methods import EMG_METHODS
+
+    for m in methods:
+        if m not in EMG_METHODS:
+            raise AvstimError(f"EMG method '{m}' is unknown; choose one of: {', '.join(EMG_METHODS)}")
+    return {"pca": load_cached(emg_pca_path(models_dir)),
+            "methods": {m: load_cached(emg_model_path(m, models_dir)) for m in methods}}
