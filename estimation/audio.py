@@ -65,3 +65,36 @@ def load_audio(path: str | os.PathLike, *, target_rate: float | None = None) -> 
         audio = resample(audio, rate, int(round(target_rate)))
         rate = int(round(target_rate))
     return audio, rate
+
+
+def clipped_fraction(audio: np.ndarray, *, run: int = 3, rel: float = 0.999) -> float:
+    """Share of samples (N,) in flat tops: runs of >= ``run`` consecutive samples whose
+    magnitude is within ``rel`` of the signal's peak (the signature of clipping)."""
+    a = np.abs(np.asarray(audio, dtype=np.float64))
+    if a.size == 0:
+        return 0.0
+    peak = a.max()
+    if not peak > 0:
+        return 0.0
+    at = np.concatenate([[False], a >= rel * peak, [False]])
+    d = np.diff(at.astype(np.int8))
+    starts, ends = np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]
+    lengths = ends - starts
+    return float(lengths[lengths >= run].sum() / a.size)
+
+
+def warn_clipping(audio: np.ndarray, where: str = "audio", *, max_fraction: float = 1e-4) -> bool:
+    """Log a warning (and return True) when more than ``max_fraction`` of the samples
+    sit in clipped flat tops; processing goes on (the features still come out finite)."""
+    frac = clipped_fraction(audio)
+    if frac > max_fraction:
+        log.warning("%s: audio looks clipped (%.2f %% of samples in flat tops at the peak); "
+                    "estimates may be less accurate - re-record or lower the gain if you can", where, 100 * frac)
+        return True
+    return False
+
+
+def is_silent(audio: np.ndarray, *, floor: float = 1e-4) -> bool:
+    """True when the RMS of (N,) is below ``floor`` (full scale 1)."""
+    a = np.asarray(audio, dtype=np.float64)
+    return bool(a.size == 0 or np.sqrt(np.mean(a * a)) < floor)

@@ -3,7 +3,9 @@
 ``register(subparsers)`` adds ``estimate`` with:
 
 * ``train --data DIR --out DIR [--holdout F]``: train and write every shipped model;
-* ``evaluate --data DIR --json OUT [--models DIR] [--holdout F]``: held-out scores as JSON;
+* ``evaluate --data DIR --json OUT [--plots DIR] [--models DIR] [--holdout F]``: scores of
+  the shipped (or ``--models``) models on every utterance of DIR as JSON, no training;
+  ``--holdout F`` instead trains on the sha1 split of DIR and scores its test part;
 * ``run --audio X.wav --out track.npz [--fps F] [--face-method M] [--head-method M]``.
 
 Handlers are ``(args) -> int`` stored as ``args.func``; user errors raise
@@ -47,6 +49,11 @@ def cmd_train(args) -> int:
     from .train import train_all
 
     out = train_all(_data_dir(args.data), Path(args.out), holdout=args.holdout)
+    emg_dir = Path(args.emg_data) if args.emg_data else Path(args.data).parent / "grid_s1_emg"
+    if args.emg_data or emg_dir.is_dir():
+        from .emg.train import train_all_emg
+
+        out.update({f"emg:{k}": v for k, v in train_all_emg(_data_dir(str(emg_dir))).items()})
     for name, path in out.items():
         log.info("wrote %s: %s", name, path)
     print("\n".join(str(p) for p in out.values()))
@@ -56,25 +63,44 @@ def cmd_train(args) -> int:
 def cmd_evaluate(args) -> int:
     from .train import evaluate
 
-    res = evaluate(_data_dir(args.data), models_dir=args.models, holdout=args.holdout)
+    data = _data_dir(args.data)
+    if args.plots:
+        from .plots import require_matplotlib
+
+        require_matplotlib()  # fail before the (long) evaluation, not after
+    if args.models is not None and not Path(args.models).is_dir():
+        raise AvstimError(f"--models {args.models}: not a folder; pass a folder of trained models "
+                          "(or leave it out to use the shipped ones)")
+    res = evaluate(data, models_dir=args.models, holdout=args.holdout,
+                   plot_dir=Path(args.plots) if args.plots else None, n_plots=args.n_plots)
     _atomic_write_text(Path(args.json), json.dumps(res, indent=2) + "\n")
     for m, r in res["methods"].items():
-        print(f"{m}: r_T={r['r_T']:.3f}")
+        print(f"{m}: r_T={r['r_T']:.3f}  " + " ".join(f"{k}={v:.3f}" for k, v in r["r_regions"].items()))
     for m, r in res["head"].items():
         print(f"head {m}: r_head={', '.join(f'{x:.2f}' for x in r['r_head'])}")
+    c = res.get("f0_head_correlation", {})
+    if c.get("n_sentences"):
+        print(f"F0-head per-sentence r ({c['n_sentences']} sentences): "
+              + ", ".join(f"{n}={x:.2f}" for n, x in zip(c["components"], c["mean_r"]))
+              + f"; multiple R mean {c['multiple_r_mean']:.2f} (adjusted {c['multiple_r_adj_mean']:.2f})")
     return 0
 
 
 def cmd_run(args) -> int:
-    from .audio import load_audio
-    from .pipeline import estimate_track
-
-    audio, sr = load_audio(args.audio)
-    track = estimate_track(audio, sr, fps=args.fps, face_method=args.face_method,
-                           head_method=args.head_method, source=str(args.audio))
     out = Path(args.out)
     if out.suffix != ".npz":
         raise AvstimError(f"--out {out}: track files are .npz; pass a path ending in .npz")
+    if args.emg:
+        from .emg.pipeline import track_from_emg
+
+        track = track_from_emg(args.emg, fps=args.fps, method=args.emg_method)
+    else:
+        from .audio import load_audio
+        from .pipeline import estimate_track
+
+        audio, sr = load_audio(args.audio)
+        track = estimate_track(audio, sr, fps=args.fps or 25.0, face_method=args.face_method,
+                               head_method=args.head_method, source=str(args.audio))
     track.save(out)
     print(out)
     return 0
@@ -86,7 +112,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     from .head import HEAD_METHODS
 
     p = subparsers.add_parser("estimate", help="estimate face tracks from speech; train/evaluate the estimators")
-    sub = p.add_subparsers(dest="estimate_command", metavar="{train,evaluate,run}")
+    sub = p.add_subparsers(dest="estimate_command", metavar="{train,evaluate,run,evaluate-emg,train-emg,run-emg}")
     sub.required = True
 
     t = sub.add_parser("train", help="train every shipped model from a recording folder")
@@ -94,23 +120,34 @@ def register(subparsers) -> argparse.ArgumentParser:
     t.add_argument("--out", required=True, help="output folder for the .npz models (e.g. estimation/models)")
     t.add_argument("--holdout", type=float, default=0.0,
                    help="fraction of sha1-sorted ids left out of training (default 0: all)")
+    t.add_argument("--emg-data", default=None,
+                   help="EMG recording folder for the EMG models (default: DATA/../grid_s1_emg when it exists)")
     t.set_defaults(func=cmd_train)
 
-    e = sub.add_parser("evaluate", help="held-out correlation scores as JSON")
-    e.add_argument("--data", required=True, help="recording folder")
+    e = sub.add_parser("evaluate", help="score the shipped models on a recording folder (JSON)")
+    e.add_argument("--data", required=True, help="recording folder (manifest.json, <id>.flac, <id>.npz)")
     e.add_argument("--json", required=True, help="output JSON path")
-    e.add_argument("--models", default=None,
-                   help="score stored models from this folder on all utterances (default: train on a split)")
-    e.add_argument("--holdout", type=float, default=0.2, help="test fraction of the sha1-sorted ids (default 0.2)")
+    e.add_argument("--plots", default=None, help="folder for measured-vs-estimated figures (needs matplotlib)")
+    e.add_argument("--n-plots", type=int, default=3, help="utterances to plot (default 3, the first ones)")
+    e.add_argument("--models", default=None, help="score the models in this folder (default: the shipped ones)")
+    e.add_argument("--holdout", type=float, default=None,
+                   help="instead: train on the sha1-sorted ids of --data and score the last fraction F (e.g. 0.2)")
     e.set_defaults(func=cmd_evaluate)
 
-    r = sub.add_parser("run", help="estimate a face track from an audio file")
-    r.add_argument("--audio", required=True, help="speech audio (wav/flac), any rate, mixed to mono")
+    r = sub.add_parser("run", help="estimate a face track from speech audio or from orofacial EMG")
+    src = r.add_mutually_exclusive_group(required=True)
+    src.add_argument("--audio", help="speech audio (wav/flac), any rate, mixed to mono")
+    src.add_argument("--emg", help="EMG recording (.npz recording file, .edf/.bdf, .c3d analog channels)")
     r.add_argument("--out", required=True, help="output track .npz")
-    r.add_argument("--fps", type=float, default=25.0, help="frame rate (default 25)")
+    r.add_argument("--fps", type=float, default=None, help="frame rate (default 25; for EMG the file's)")
+    r.add_argument("--emg-method", default=None, help="EMG estimator (default: the shipped default)")
     r.add_argument("--face-method", default=None, choices=FACE_METHODS, help="face estimator")
     r.add_argument("--head-method", default=None, choices=HEAD_METHODS, help="head estimator")
     r.set_defaults(func=cmd_run)
+
+    from .emg.cli import add_commands
+
+    add_commands(sub)
     return p
 
 

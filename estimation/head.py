@@ -9,8 +9,9 @@ values), so predictions are motion about the reference pose.
 
 Methods (``make_head_estimator``):
 
-* ``"context-ridge"`` (default): ridge over +-10 frames of context
-  (:class:`HeadContextRidge`);
+* ``"context-mlp"`` (default): a small multi-output time-delay network over +-25
+  frames (:class:`HeadContextMLP`, nonlinear, temporal context);
+* ``"context-ridge"``: ridge over +-10 frames of context (:class:`HeadContextRidge`);
 * ``"linear"``: frame-by-frame least squares (no context), the paper's analysis.
 """
 
@@ -21,9 +22,10 @@ import numpy as np
 from render.errors import AvstimError
 
 from .context import DEFAULT_ALPHAS, ContextRidge
+from .mlp import ContextMLP
 
-DEFAULT_HEAD_METHOD = "context-ridge"
-HEAD_METHODS = ("context-ridge", "linear")
+DEFAULT_HEAD_METHOD = "context-mlp"
+HEAD_METHODS = ("context-mlp", "context-ridge", "linear")
 HEAD_FEATURE_NAMES = ("log_f0_rel100", "voiced", "log_rms")
 
 
@@ -53,10 +55,23 @@ class HeadLinear(ContextRidge):
         super().__init__(n_context=n_context, alphas=alphas, val_fraction=val_fraction)
 
 
+class HeadContextMLP(ContextMLP):
+    """ContextMLP sized for (T, 3) head features -> (T, 6) pose; +-25 frames (1 s at 25 fps)."""
+
+    def __init__(self, *, n_context: int = 25, n_proj: int = 8, n_hidden: int = 32,
+                 learning_rate: float = 1e-3, batch_size: int = 256, max_epochs: int = 30,
+                 patience: int = 5, weight_decay: float = 1e-3, val_fraction: float = 0.1,
+                 lr_decay: float = 1.0, n_seeds: int = 3, seed: int = 0):
+        super().__init__(n_context=n_context, n_proj=n_proj, n_hidden=n_hidden, learning_rate=learning_rate,
+                         batch_size=batch_size, max_epochs=max_epochs, patience=patience,
+                         weight_decay=weight_decay, val_fraction=val_fraction, lr_decay=lr_decay,
+                         n_seeds=n_seeds, seed=seed)
+
+
 def make_head_estimator(method: str | None = None, **kw):
     """Unfitted head estimator for ``method`` (default :data:`DEFAULT_HEAD_METHOD`)."""
     method = DEFAULT_HEAD_METHOD if method is None else method
-    reg = {"context-ridge": HeadContextRidge, "linear": HeadLinear}
+    reg = {"context-mlp": HeadContextMLP, "context-ridge": HeadContextRidge, "linear": HeadLinear}
     if method not in reg:
         raise AvstimError(f"head method '{method}' is unknown; choose one of: {', '.join(reg)}")
     return reg[method](**kw)

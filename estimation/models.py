@@ -29,13 +29,14 @@ RETRAIN_HINT = "retrain with 'avstim estimate train --data ../shared/data/grid_s
 
 def _classes() -> dict:
     from .context import ContextRidge, QuadContextRidge
-    from .head import HeadContextRidge, HeadLinear
+    from .head import HeadContextMLP, HeadContextRidge, HeadLinear
     from .linear import LinearFaceEstimator
+    from .mlp import ContextMLP
     from .nn import PaperNN
     from .pca import FacePCA
 
     return {c.__name__: c for c in (FacePCA, LinearFaceEstimator, ContextRidge, QuadContextRidge, HeadContextRidge,
-                                    HeadLinear, PaperNN)}
+                                    HeadLinear, PaperNN, ContextMLP, HeadContextMLP)}
 
 
 def _jsonable(v):
@@ -117,11 +118,9 @@ def _load(path: Path):
 
 def load_face_model(method: str | None = None, *, models_dir=None):
     """Fitted face estimator (features (T, 11) -> PCs (T, K)) for ``method``."""
-    from .face import DEFAULT_FACE_METHOD, FACE_METHODS
+    from .face import DEFAULT_FACE_METHOD, check_method
 
-    method = method or DEFAULT_FACE_METHOD
-    if method not in FACE_METHODS:
-        raise AvstimError(f"face method '{method}' is unknown; choose one of: {', '.join(FACE_METHODS)}")
+    method = check_method(method or DEFAULT_FACE_METHOD)
     return _load(face_model_path(method, models_dir))
 
 

@@ -1,7 +1,8 @@
 """Speech audio -> :class:`FaceTrack` with the shipped models.
 
 ``estimate_track`` computes, for frame ``i`` at ``i / fps`` s, the acoustic features
-(:mod:`estimation.features`) and F0 (:mod:`estimation.f0`) with the settings the models
+(:mod:`estimation.features`, and :mod:`estimation.spectral` for models that use log mel
+energies) and F0 (:mod:`estimation.f0`) with the settings the models
 were trained with (stored in the model files), predicts face PCs with the face
 method and within-utterance head motion with the head method, and packs them with the
 face PCA into a track.
@@ -15,11 +16,13 @@ import numpy as np
 
 from render.errors import AvstimError
 
-from .audio import resample
+from .audio import is_silent, resample, warn_clipping
 from .f0 import extract_f0
+from .face import FACE_INPUTS, face_inputs
 from .features import acoustic_features
 from .head import head_features
 from .models import load_face_model, load_head_model, load_pca
+from .spectral import DEFAULT_MEL, log_mel_features
 from .track import FaceTrack
 
 log = logging.getLogger(__name__)
@@ -74,17 +77,26 @@ def estimate_track(audio: np.ndarray, sample_rate: float, *, fps: float = 25.0, 
         n_frames = max(1, int(round(fps * duration)))
     if n_frames < 1:
         raise AvstimError(f"estimate_track: n_frames={n_frames}; pass a positive frame count")
+    src = source or "audio"
+    if is_silent(audio):
+        log.warning("%s: audio is silent (RMS < 1e-4 of full scale); the track holds the rest face", src)
+    warn_clipping(audio, src)
     if int(round(sample_rate)) != int(round(rate)):
         log.warning("estimate_track: resampling audio from %g Hz to the models' %g Hz", sample_rate, rate)
         audio = resample(audio, sample_rate, rate)
     times = np.arange(n_frames) / fps
     feats = acoustic_features(audio, rate, times, window_s=window_s, order=int(meta.get("lpc_order", 10)))
     f0 = extract_f0(audio, rate, times, fmin=float(meta.get("f0_min", 60)), fmax=float(meta.get("f0_max", 400)))
-    pcs = face.predict(feats)
+    kind = getattr(face, "meta", {}).get("inputs") or FACE_INPUTS[face_method]
+    mel = None
+    if "mel" in kind:
+        mel_cfg = {**DEFAULT_MEL, **getattr(face, "meta", {}).get("mel", {})}
+        mel_cfg["offsets_s"] = tuple(mel_cfg["offsets_s"])
+        mel = log_mel_features(audio, rate, times, **mel_cfg)
+    pcs = face.predict(face_inputs(kind, feats, mel))
     pose = head.predict(head_features(f0, feats[:, -1]))
     if not (np.all(np.isfinite(pcs)) and np.all(np.isfinite(pose))):  # defensive: should not happen
         raise AvstimError("estimate_track: the models produced NaN/inf; retrain them with 'avstim estimate train'")
-    src = source or "audio"
     return FaceTrack(fps=float(fps), face_pcs=pcs, head_pose=pose, pca_mean=pca.mean_, pca_basis=pca.components_,
                      marker_names=tuple(meta.get("marker_names", [f"m{i}" for i in range(pca.mean_.shape[0])])),
                      source=f"{src}; face={face_method}; head={head_method}")

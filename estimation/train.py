@@ -14,9 +14,9 @@ Targets
 * head: ``head_pose`` minus the utterance's mean pose.
 
 Held-out split (``split_ids``): ids sorted by their ``sha1`` hex digest; the last
-``holdout`` fraction (default 20 %) is the test set.  ``evaluate`` trains on the rest
-and reports on the test set (or, with ``models_dir``, scores stored models on every
-utterance of the folder).
+``holdout`` fraction (default 20 %) is the test set.  ``evaluate`` scores the stored
+(by default the shipped) models on every utterance of a folder; with ``holdout`` it
+trains on the rest of the split and reports on the test set.
 
 Scores: Pearson r pooled over frames, with each coordinate centred by its mean within
 its utterance (invalid frames masked): ``r_T`` over all markers x axes, ``r_regions``
@@ -35,13 +35,15 @@ import numpy as np
 
 from render.errors import AvstimError
 
-from .audio import load_audio
+from .audio import load_audio, warn_clipping
+from .analysis import f0_head_correlation
 from .f0 import extract_f0
-from .face import DEFAULT_FACE_METHOD, FACE_METHODS, make_face_estimator
+from .face import DEFAULT_FACE_METHOD, FACE_INPUTS, FACE_METHODS, face_inputs, make_face_estimator
 from .features import acoustic_features
 from .head import DEFAULT_HEAD_METHOD, HEAD_METHODS, head_features, make_head_estimator
-from .models import face_model_path, head_model_path, load_model, pca_path, save_model
+from .models import MODELS_DIR, face_model_path, head_model_path, load_model, pca_path, save_model
 from .pca import FacePCA
+from .spectral import DEFAULT_MEL, log_mel_features
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +64,8 @@ REGIONS = {
 def feature_meta() -> dict:
     """Feature settings stored with every model (the pipeline reuses them)."""
     return {"sample_rate": SAMPLE_RATE, "window_s": WINDOW_S, "lpc_order": LPC_ORDER,
-            "f0_min": F0_RANGE[0], "f0_max": F0_RANGE[1]}
+            "f0_min": F0_RANGE[0], "f0_max": F0_RANGE[1],
+            "mel": {k: list(v) if isinstance(v, tuple) else v for k, v in DEFAULT_MEL.items()}}
 
 
 def list_ids(data_dir) -> list[str]:
@@ -97,6 +100,11 @@ class Utterance:
     markers: np.ndarray  # (T, M, 3), NaN on invalid
     head_pose: np.ndarray  # (T, 6), NaN on invalid
     valid: np.ndarray  # (T,) bool
+    mel: np.ndarray | None = None  # (T, 160) log mel energies
+
+    def inputs(self, kind: str) -> np.ndarray:
+        """Face-model inputs of ``kind`` (see :func:`estimation.face.face_inputs`)."""
+        return face_inputs(kind, self.features, self.mel)
 
     @property
     def centred_markers(self) -> np.ndarray:
@@ -126,26 +134,61 @@ class Dataset:
 
 
 def load_utterance(data_dir, uid: str) -> tuple[Utterance, tuple[str, ...], float]:
+    """One recording: ``<uid>.npz`` (motion) + ``<uid>.flac`` (audio) of ``data_dir``.
+
+    Frames whose markers or head pose hold NaN/inf are marked invalid (masked in
+    training and scoring).  Raises :class:`AvstimError` for missing fields, arrays
+    whose frame counts disagree, or audio much shorter than the motion.
+    """
     data_dir = Path(data_dir)
     npz = data_dir / f"{uid}.npz"
     if not npz.is_file():
         raise AvstimError(f"{npz}: motion file listed in the manifest is missing; restore it or drop the id")
-    with np.load(npz, allow_pickle=False) as z:
+    try:
+        z = np.load(npz, allow_pickle=False)
+    except Exception as exc:  # noqa: BLE001
+        raise AvstimError(f"{npz}: not a readable .npz ({exc.__class__.__name__}); regenerate the motion file") from None
+    with z:
         for key in ("markers", "head_pose", "fps", "marker_names"):
             if key not in z.files:
                 raise AvstimError(f"{npz}: missing field '{key}'; the file must follow the grid_s1 layout")
         markers = z["markers"].astype(np.float64)
         pose = z["head_pose"].astype(np.float64)
         fps = float(z["fps"])
-        names = tuple(str(n) for n in z["marker_names"].tolist())
-        valid = z["valid"].astype(bool) if "valid" in z.files else np.ones(markers.shape[0], bool)
+        names = tuple(str(n) for n in np.atleast_1d(z["marker_names"]).tolist())
+        valid = z["valid"].astype(bool) if "valid" in z.files else None
+    if markers.ndim != 3 or markers.shape[2] != 3 or markers.shape[1] != len(names):
+        raise AvstimError(f"{npz}: field 'markers' has shape {markers.shape} for {len(names)} marker_names; "
+                          "expected (T, M, 3) with M = len(marker_names)")
     T = markers.shape[0]
-    valid = valid & np.all(np.isfinite(markers.reshape(T, -1)), axis=1) & np.all(np.isfinite(pose), axis=1)
-    audio, sr = load_audio(data_dir / f"{uid}.flac", target_rate=SAMPLE_RATE)
+    if pose.shape != (T, 6):
+        raise AvstimError(f"{npz}: field 'head_pose' has shape {pose.shape}; expected ({T}, 6) to match "
+                          f"'markers' ({T} frames) - write one pose per marker frame")
+    if valid is None:
+        valid = np.ones(T, bool)
+    if valid.shape != (T,):
+        raise AvstimError(f"{npz}: field 'valid' has shape {valid.shape}; expected ({T},) to match 'markers'")
+    if not (np.isfinite(fps) and fps > 0):
+        raise AvstimError(f"{npz}: field 'fps' is {fps}; store the motion frame rate in Hz")
+    finite = np.all(np.isfinite(markers.reshape(T, -1)), axis=1) & np.all(np.isfinite(pose), axis=1)
+    if np.any(valid & ~finite):
+        log.info("%s: %d frame(s) with NaN/inf markers or pose masked", npz, int(np.sum(valid & ~finite)))
+    valid = valid & finite
+    flac = data_dir / f"{uid}.flac"
+    if not flac.is_file() and (data_dir / f"{uid}.wav").is_file():
+        flac = data_dir / f"{uid}.wav"
+    audio, sr = load_audio(flac, target_rate=SAMPLE_RATE)
+    duration = audio.shape[0] / sr
+    if duration < (T - 1) / fps:
+        raise AvstimError(f"{flac}: audio is {duration:.3f} s but '{npz.name}' has {T} frames at {fps:g} fps "
+                          f"({(T - 1) / fps:.3f} s); audio and motion must cover the same time - trim the motion "
+                          "or supply the full recording")
+    warn_clipping(audio, str(flac))
     times = np.arange(T) / fps
     feats = acoustic_features(audio, sr, times, window_s=WINDOW_S, order=LPC_ORDER)
+    mel = log_mel_features(audio, sr, times, **DEFAULT_MEL)
     f0 = extract_f0(audio, sr, times, fmin=F0_RANGE[0], fmax=F0_RANGE[1])
-    return Utterance(uid, feats, f0, markers, pose, valid), names, fps
+    return Utterance(uid, feats, f0, markers, pose, valid, mel), names, fps
 
 
 def load_dataset(data_dir, ids=None, *, progress: bool = True) -> Dataset:
@@ -176,20 +219,26 @@ def face_targets(ds: Dataset, pca: FacePCA) -> list[np.ndarray]:
     return [pca.transform(u.centred_markers + pca.mean_) for u in ds.utterances]
 
 
-def train_models(ds: Dataset, *, face_methods=FACE_METHODS, head_methods=HEAD_METHODS) -> dict:
+def train_models(ds: Dataset, *, face_methods=FACE_METHODS, head_methods=HEAD_METHODS,
+                 progress: bool = False) -> dict:
     """Fit the PCA, every face method and every head method on ``ds``."""
+    from tqdm import tqdm
+
     pca = fit_pca(ds)
     y = face_targets(ds, pca)
-    X = [u.features for u in ds.utterances]
     models = {"pca": pca, "face": {}, "head": {}}
-    for m in face_methods:
-        log.info("training face method %s on %d utterances", m, len(X))
-        models["face"][m] = make_face_estimator(m).fit(X, y)
     H = [u.head_inputs for u in ds.utterances]
     P = [u.centred_pose for u in ds.utterances]
-    for m in head_methods:
-        log.info("training head method %s", m)
-        models["head"][m] = make_head_estimator(m).fit(H, P)
+    jobs = [("face", m) for m in face_methods] + [("head", m) for m in head_methods]
+    bar = tqdm(jobs, desc="train", unit="model", disable=not progress, leave=False)
+    for part, m in bar:
+        bar.set_postfix_str(f"{part} {m}")
+        log.info("training %s method %s on %d utterances", part, m, len(y))
+        if part == "face":
+            X = [u.inputs(FACE_INPUTS[m]) for u in ds.utterances]
+            models["face"][m] = make_face_estimator(m).fit(X, y)
+        else:
+            models["head"][m] = make_head_estimator(m).fit(H, P)
     return models
 
 
@@ -203,12 +252,13 @@ def train_all(data_dir, out_dir, *, holdout: float = 0.0, face_methods=FACE_METH
     ids = list_ids(data_dir)
     train_ids, _ = split_ids(ids, holdout)
     ds = load_dataset(data_dir, train_ids, progress=progress)
-    models = train_models(ds, face_methods=face_methods, head_methods=head_methods)
+    models = train_models(ds, face_methods=face_methods, head_methods=head_methods, progress=progress)
     meta = {**feature_meta(), "fps": ds.fps, "n_utterances": len(ds.utterances),
             "marker_names": list(ds.marker_names), "data": Path(data_dir).name, "holdout": holdout}
     out = {"pca": save_model(models["pca"], pca_path(out_dir), meta=meta)}
     for m, est in models["face"].items():
-        out[f"face_{m}"] = save_model(est, face_model_path(m, out_dir), meta={**meta, "method": m})
+        out[f"face_{m}"] = save_model(est, face_model_path(m, out_dir),
+                                      meta={**meta, "method": m, "inputs": FACE_INPUTS[m]})
     for m, est in models["head"].items():
         out[f"head_{m}"] = save_model(est, head_model_path(m, out_dir), meta={**meta, "method": m})
     return out
@@ -226,72 +276,108 @@ def _centre(x: np.ndarray) -> np.ndarray:
     return x - x.mean(axis=0)
 
 
-def score_models(ds: Dataset, models: dict) -> dict:
-    """Scores of fitted ``models`` (as from :func:`train_models`) on ``ds``."""
+def predictions(u: Utterance, models: dict) -> dict:
+    """Per-method predictions for one utterance: ``{"face": {m: (T, K)}, "head": {m: (T, 6)}}``."""
+    return {"face": {m: est.predict(u.inputs(FACE_INPUTS[m])) for m, est in models["face"].items()},
+            "head": {m: est.predict(u.head_inputs) for m, est in models["head"].items()}}
+
+
+def score_models(ds: Dataset, models: dict, *, plot_dir=None, n_plots: int = 3) -> dict:
+    """Scores of fitted ``models`` (``{"pca", "face": {m: est}, "head": {m: est}}``) on ``ds``.
+
+    Returns ``{"default", "n_utterances", "methods": {m: {"r_T", "r_regions", "r_pc"}},
+    "head_default", "head": {m: {"r_head"}}, "f0_head_correlation": {...}}``.  With
+    ``plot_dir``, figures of measured vs estimated components for the first ``n_plots``
+    utterances are written there (needs matplotlib).
+    """
     pca = models["pca"]
     names = ds.marker_names
+    if pca.mean_.shape[0] != len(names):
+        raise AvstimError(f"{ds.meta.get('data_dir', 'data')}: recordings have {len(names)} markers but the face "
+                          f"PCA was trained on {pca.mean_.shape[0]}; evaluate on data with the models' marker layout")
     region_idx = {r: [i for i, n in enumerate(names) if n.startswith(pre)] for r, pre in REGIONS.items()}
-    out = {"default": DEFAULT_FACE_METHOD, "n_utterances": len(ds.utterances), "methods": {},
-           "head_default": DEFAULT_HEAD_METHOD, "head": {}}
+    face_methods = list(models["face"])
+    head_methods = list(models["head"])
+    all_pairs = {m: [] for m in face_methods}
+    reg_pairs = {m: {r: [] for r in REGIONS} for m in face_methods}
+    pc_pairs = {m: [] for m in face_methods}
+    head_pairs = {m: [] for m in head_methods}
     y = face_targets(ds, pca)
-    for m, est in models["face"].items():
-        all_pairs, reg_pairs, pc_pairs = [], {r: [] for r in REGIONS}, []
-        for u, yt in zip(ds.utterances, y):
-            v = u.valid
-            if v.sum() < 2:
-                continue
-            pred_pc = est.predict(u.features)
-            pred_m = pca.inverse_transform(pred_pc)[v]
-            meas_m = u.markers[v]
-            cm, cp = _centre(meas_m), _centre(pred_m)
-            all_pairs.append((cm, cp))
+    plotted = 0
+    for u, yt in zip(ds.utterances, y):
+        v = u.valid
+        if v.sum() < 2:
+            continue
+        pred = predictions(u, models)
+        meas_m = u.markers[v]
+        cm = _centre(meas_m)
+        for m in face_methods:
+            pred_pc = pred["face"][m]
+            cp = _centre(pca.inverse_transform(pred_pc)[v])
+            all_pairs[m].append((cm, cp))
             for r, idx in region_idx.items():
                 if idx:
-                    reg_pairs[r].append((cm[:, idx], cp[:, idx]))
-            pc_pairs.append((_centre(yt[v]), _centre(pred_pc[v])))
-        K = pca.components_.shape[0]
+                    reg_pairs[m][r].append((cm[:, idx], cp[:, idx]))
+            pc_pairs[m].append((_centre(yt[v]), _centre(pred_pc[v])))
+        for m in head_methods:
+            head_pairs[m].append((_centre(u.head_pose[v]), _centre(pred["head"][m][v])))
+        if plot_dir is not None and plotted < n_plots:
+            from .plots import plot_utterance
+
+            plot_utterance(plot_dir, u, yt, pred, fps=ds.fps)
+            plotted += 1
+    K = pca.components_.shape[0]
+    out = {"default": DEFAULT_FACE_METHOD, "n_utterances": len(ds.utterances), "methods": {},
+           "head_default": DEFAULT_HEAD_METHOD, "head": {}}
+    for m in face_methods:
         out["methods"][m] = {
-            "r_T": _pooled_r(all_pairs),
-            "r_regions": {r: _pooled_r(p) if p else float("nan") for r, p in reg_pairs.items()},
-            "r_pc": [_pooled_r([(a[:, k], b[:, k]) for a, b in pc_pairs]) for k in range(K)],
+            "r_T": _pooled_r(all_pairs[m]) if all_pairs[m] else float("nan"),
+            "r_regions": {r: _pooled_r(p) if p else float("nan") for r, p in reg_pairs[m].items()},
+            "r_pc": [_pooled_r([(a[:, k], b[:, k]) for a, b in pc_pairs[m]]) if pc_pairs[m] else float("nan")
+                     for k in range(K)],
         }
-    for m, est in models["head"].items():
-        pairs = []
-        for u in ds.utterances:
-            v = u.valid
-            if v.sum() < 2:
-                continue
-            pred = est.predict(u.head_inputs)[v]
-            pairs.append((_centre(u.head_pose[v]), _centre(pred)))
-        out["head"][m] = {"r_head": [_pooled_r([(a[:, k], b[:, k]) for a, b in pairs]) for k in range(6)]}
+    for m in head_methods:
+        out["head"][m] = {"r_head": [_pooled_r([(a[:, k], b[:, k]) for a, b in head_pairs[m]])
+                                     if head_pairs[m] else float("nan") for k in range(6)]}
+    corr = f0_head_correlation((u.f0, u.head_pose, u.valid) for u in ds.utterances)
+    corr.pop("per_sentence")
+    out["f0_head_correlation"] = corr
     return out
 
 
-def evaluate(data_dir, *, models_dir=None, holdout: float = 0.2, face_methods=FACE_METHODS,
-             head_methods=HEAD_METHODS, progress: bool = True) -> dict:
-    """Held-out scores.
+def load_models(models_dir=None, *, face_methods=FACE_METHODS, head_methods=HEAD_METHODS) -> dict:
+    """Stored models from ``models_dir`` (default: the shipped ``estimation/models``)."""
+    d = Path(models_dir) if models_dir is not None else MODELS_DIR
+    return {"pca": load_model(pca_path(d)),
+            "face": {m: load_model(face_model_path(m, d)) for m in face_methods},
+            "head": {m: load_model(head_model_path(m, d)) for m in head_methods}}
 
-    Without ``models_dir``: train on the first ``1 - holdout`` of the sha1-sorted ids of
-    ``data_dir`` and score on the rest.  With ``models_dir``: score the stored models
-    on every utterance of ``data_dir`` (e.g. a held-out folder).  Returns
-    ``{"default", "n_utterances", "methods": {m: {"r_T", "r_regions", "r_pc"}},
-    "head_default", "head": {m: {"r_head"}}, "split"}``.
+
+def evaluate(data_dir, *, models_dir=None, holdout: float | None = None, face_methods=FACE_METHODS,
+             head_methods=HEAD_METHODS, plot_dir=None, n_plots: int = 3, progress: bool = True) -> dict:
+    """Scores on a recording folder.
+
+    Default (``holdout=None``): the stored models of ``models_dir`` (default: the
+    shipped ones) are scored on *every* utterance of ``data_dir``; nothing is trained.
+    With ``holdout`` in (0, 1): train on the first ``1 - holdout`` of the sha1-sorted ids
+    of ``data_dir`` and score on the rest (:func:`split_ids`).  Returns the dict of
+    :func:`score_models` plus ``"split"`` (a sentence saying which data were scored).
     """
     ids = list_ids(data_dir)
-    if models_dir is None:
-        if not 0 < holdout < 1:
-            raise AvstimError(f"evaluate: holdout={holdout} must be in (0, 1) when no --models folder is given")
-        train_ids, test_ids = split_ids(ids, holdout)
-        ds = load_dataset(data_dir, progress=progress)
-        models = train_models(ds.subset(train_ids), face_methods=face_methods, head_methods=head_methods)
-        res = score_models(ds.subset(test_ids), models)
-        res["split"] = (f"ids sorted by sha1 hex; trained on first {len(train_ids)}, "
-                        f"tested on last {len(test_ids)} ({holdout:.0%})")
-    else:
-        models = {"pca": load_model(pca_path(models_dir)),
-                  "face": {m: load_model(face_model_path(m, models_dir)) for m in face_methods},
-                  "head": {m: load_model(head_model_path(m, models_dir)) for m in head_methods}}
+    if holdout is None:
+        models = load_models(models_dir, face_methods=face_methods, head_methods=head_methods)
         ds = load_dataset(data_dir, ids, progress=progress)
-        res = score_models(ds, models)
-        res["split"] = f"stored models from {models_dir} scored on all {len(ids)} utterances"
+        res = score_models(ds, models, plot_dir=plot_dir, n_plots=n_plots)
+        res["split"] = (f"stored models from {Path(models_dir) if models_dir else MODELS_DIR} scored on all "
+                        f"{len(ids)} utterances of {Path(data_dir).name}")
+        return res
+    if not 0 < holdout < 1:
+        raise AvstimError(f"evaluate: holdout={holdout} must be in (0, 1); pass e.g. --holdout 0.2")
+    train_ids, test_ids = split_ids(ids, holdout)
+    ds = load_dataset(data_dir, progress=progress)
+    models = train_models(ds.subset(train_ids), face_methods=face_methods, head_methods=head_methods,
+                          progress=progress)
+    res = score_models(ds.subset(test_ids), models, plot_dir=plot_dir, n_plots=n_plots)
+    res["split"] = (f"ids sorted by sha1 hex; trained on first {len(train_ids)}, "
+                    f"tested on last {len(test_ids)} ({holdout:.0%})")
     return res

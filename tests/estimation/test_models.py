@@ -81,7 +81,7 @@ def test_paper_nn_fits_nonlinear_target():
 
 def test_dispatchers():
     assert type(make_face_estimator()) is type(make_face_estimator(DEFAULT_FACE_METHOD))
-    with pytest.raises(AvstimError, match="linear, context-ridge"):
+    with pytest.raises(AvstimError, match="choose one of: linear, paper-nn, .*context-mlp"):
         make_face_estimator("bogus")
     with pytest.raises(AvstimError, match="context-ridge"):
         make_head_estimator("bogus")

@@ -29,7 +29,7 @@ def test_too_short_audio_raises():
 
 
 @needs_models
-@pytest.mark.parametrize("face", ["linear", "context-ridge", "context-ridge-quad", "paper-nn"])
+@pytest.mark.parametrize("face", ["linear", "context-ridge", "context-ridge-quad", "paper-nn", "context-mlp"])
 def test_methods_and_resampling(face, caplog):
     sr = 22050
     t = np.arange(int(0.8 * sr)) / sr
