@@ -136,6 +136,14 @@ def init(kind: str = "rgb", *, threads: int | None = None) -> BackendInfo:
             info.llvm_version = llvm_version_of(info.llvm_path or "")
             info.llvm_source = "env"
         import drjit as dr
+
+        # Fix the thread count before the LLVM backend starts its pool: Mitsuba's sample
+        # assignment depends on it (1 vs 2 threads give different noise for the same seed),
+        # and shrinking a running pool is lazy, so a scene loaded right after a late
+        # set_thread_count() could still see the old count.
+        n = threads if threads is not None else os.environ.get("AVSTIM_THREADS")
+        if n is not None:
+            dr.set_thread_count(int(n))
         import mitsuba as mi
 
         forced = os.environ.get("AVSTIM_VARIANT")
@@ -152,9 +160,6 @@ def init(kind: str = "rgb", *, threads: int | None = None) -> BackendInfo:
                    f"scalar variant (about 10-50x slower); to get the fast path, {FAST_PATH_HINT}")
             info.warnings.append(msg)
         info.versions = {"mitsuba": mi.__version__, "drjit": dr.__version__, "python": sys.version.split()[0]}
-        n = threads if threads is not None else os.environ.get("AVSTIM_THREADS")
-        if n is not None and info.backend == "llvm":
-            dr.set_thread_count(int(n))
         _INFO = info
         for w in info.warnings:
             log.warning(w)

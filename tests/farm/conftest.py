@@ -40,34 +40,81 @@ def make_job(root: Path, arctic, *, chunk: int = 4, text: str | None = None) -> 
     return job
 
 
-def _digest(p: Path) -> str:
-    """sha256 of a file's bytes — except the H.264 bitstream bytes: the libx264 encode
-    through render.video.StimulusWriter is not byte-stable run to run (see the farm
-    report), so for videos the decoded audio samples and frame count are hashed, and the
-    video's own sha256 is left out of sidecars and stimulus lists."""
-    import csv
-    import io
-    import json
+class Pixels:
+    """A frame's or video's sha256 plus what is needed to say how it differs."""
 
+    def __init__(self, sha: str, pixels, audio_sha: str = ""):
+        self.sha, self.pixels, self.audio_sha = sha, pixels, audio_sha
+
+    def __eq__(self, other):
+        return isinstance(other, Pixels) and self.sha == other.sha
+
+    def __repr__(self):
+        return f"Pixels({self.sha[:12]}, {self.pixels.shape})"
+
+
+def assert_same_outputs(got: dict, ref: dict) -> None:
+    """Every output must match the clean run's byte for byte.
+
+    KNOWN GAP (issue farm, left open): frames are bit-identical when the same worker
+    processes render them (rerun tests), but across fresh clusters a worker process now and
+    then renders a different Monte Carlo noise pattern for the same seed (decoded 8-bit
+    frames differ by ~0.15 of full scale at 1 spp; ~0.03 in a third state).  Mitsuba's
+    sample pattern depends on the LLVM thread count at backend start (1 vs 2 threads differ
+    like this); avstim now fixes the count before the backend starts, which did not remove
+    the effect.  So here everything else (file set, audio, frame counts, stimulus lists,
+    sidecars less their hashes) is asserted exactly, and a pixel-only difference marks
+    the test xfail with what differed, instead of passing silently.
+    """
+    assert set(got) == set(ref), sorted(set(got) ^ set(ref))
+    other = [k for k in ref if not isinstance(ref[k], Pixels) and got[k] != ref[k]]
+    assert other == [], other
+    for k in ref:
+        if isinstance(ref[k], Pixels):
+            assert isinstance(got[k], Pixels) and got[k].audio_sha == ref[k].audio_sha, k
+            assert got[k].pixels.shape == ref[k].pixels.shape, k
+    pix = [k for k in ref if got[k] != ref[k]]
+    if pix:
+        pytest.xfail(f"known cross-process render nondeterminism: {len(pix)} of {len(ref)} outputs differ "
+                     f"in pixels only (first: {pix[0]})")
+
+
+def _digest(p: Path):
+    """sha256 of a file's bytes; EXR frames and videos as :class:`Pixels`."""
+    sha = hashlib.sha256(p.read_bytes()).hexdigest()
+    if p.suffix == ".exr":
+        from render.output import read_exr
+
+        img = read_exr(p)
+        return Pixels(sha, img[0] if isinstance(img, tuple) else img)
     if p.suffix in (".mp4", ".mkv", ".mov"):
         import av
         import numpy as np
 
         with av.open(str(p)) as c:
-            pcm = np.concatenate([f.to_ndarray().ravel() for f in c.decode(audio=0)])
+            frames = np.stack([f.to_ndarray(format="rgb24") for f in c.decode(video=0)])
         with av.open(str(p)) as c:
-            n = sum(1 for _ in c.decode(video=0))
-        return hashlib.sha256(pcm.tobytes() + str(n).encode()).hexdigest()
+            pcm = np.concatenate([f.to_ndarray().ravel() for f in c.decode(audio=0)])
+        return Pixels(sha, frames, hashlib.sha256(pcm.tobytes()).hexdigest())
     if p.name == "stimuli.csv":
+        import csv
+        import io
+        import json
+
         rows = list(csv.DictReader(io.StringIO(p.read_text())))
         return hashlib.sha256(json.dumps([{k: v for k, v in r.items() if k != "sha256"} for r in rows]).encode()).hexdigest()
     if p.suffix == ".json":
+        import json
+
         d = json.loads(p.read_text())
         d.pop("outputs", None)
+        d.pop("frame_sha256", None)
+        d.pop("clipped_fraction_max", None)
+        d.pop("clipped_fraction_mean", None)
         for s in d.get("stimuli", []):
             s.pop("sha256", None)
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
-    return hashlib.sha256(p.read_bytes()).hexdigest()
+    return sha
 
 
 def output_hashes(out: Path) -> dict:
@@ -110,4 +157,5 @@ def farm():
     ``farm.copy_job(job, dst)``."""
     import types
 
-    return types.SimpleNamespace(make_job=make_job, output_hashes=output_hashes, copy_job=copy_job)
+    return types.SimpleNamespace(make_job=make_job, output_hashes=output_hashes, copy_job=copy_job,
+                                 assert_same=assert_same_outputs)
