@@ -62,6 +62,8 @@ class FaceModel:
     marker_map_bias: np.ndarray
     weight_limit: np.ndarray
     provenance: dict = field(default_factory=dict)
+    uv: np.ndarray | None = None  # optional (N, 2) texture coordinates, v = 0 at the image's top row
+    texture: str | None = None  # optional path of the albedo image (sRGB) the uv index into
 
     def __post_init__(self) -> None:
         self.vertices = np.asarray(self.vertices, dtype=np.float64)
@@ -74,6 +76,8 @@ class FaceModel:
         self.weight_limit = np.asarray(self.weight_limit, dtype=np.float64)
         self.part_names = tuple(map(str, self.part_names))
         self.marker_names = tuple(map(str, self.marker_names))
+        if self.uv is not None:
+            self.uv = np.asarray(self.uv, dtype=np.float64)
         self.validate()
 
     def validate(self, where: str = "face model") -> None:
@@ -98,6 +102,8 @@ class FaceModel:
             raise AvstimError(f"{where}: field 'marker_map' has shape {self.marker_map.shape}; expected ({K}, {3 * M})")
         if self.weight_limit.shape != (K,):
             raise AvstimError(f"{where}: field 'weight_limit' has shape {self.weight_limit.shape}; expected ({K},)")
+        if self.uv is not None and self.uv.shape != (N, 2):
+            raise AvstimError(f"{where}: field 'uv' has shape {self.uv.shape}; expected ({N}, 2)")
         for name in ("vertices", "modes", "marker_map"):
             if not np.isfinite(getattr(self, name)).all():
                 raise AvstimError(f"{where}: field '{name}' holds NaN/inf; rebuild the face model")
@@ -133,8 +139,13 @@ class FaceModel:
         fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=path.parent)
         os.close(fd)
         try:
+            extra = {}
+            if self.uv is not None:
+                extra["uv"] = self.uv.astype(np.float32)
+            if self.texture is not None:
+                extra["texture"] = np.array(str(self.texture))
             np.savez_compressed(
-                tmp, format=np.array(FACE_FORMAT), vertices=self.vertices.astype(np.float32),
+                tmp, **extra, format=np.array(FACE_FORMAT), vertices=self.vertices.astype(np.float32),
                 faces=self.faces.astype(np.int32), face_part=self.face_part.astype(np.int8),
                 part_names=np.array(self.part_names), modes=self.modes.astype(np.float32),
                 marker_vertex=self.marker_vertex.astype(np.int32), marker_names=np.array(self.marker_names),
@@ -164,6 +175,7 @@ class FaceModel:
             if key not in d:
                 raise AvstimError(f"{path}: face model is missing field '{key}'; rebuild it with 'avstim scans build'")
         try:
-            return cls(**{k: d[k] for k in fields}, provenance=json.loads(str(d.get("provenance", "{}"))))
+            return cls(**{k: d[k] for k in fields}, provenance=json.loads(str(d.get("provenance", "{}"))),
+                       uv=d.get("uv"), texture=str(d["texture"]) if "texture" in d else None)
         except AvstimError as exc:
             raise AvstimError(str(exc).replace("face model:", f"{path}:", 1)) from None

@@ -1,0 +1,185 @@
+"""Register one subject's postures and measure everything against ground truth.
+
+Folder layout of ``../shared/data/scan-sim/<subject>/``: ``<posture>.ply``,
+``<posture>.landmarks.json`` and (for evaluation) ``<posture>.truth.npz`` with
+``vertices`` (N, 3) in the template topology, scan frame.  ``neutral`` must be present.
+
+Metrics (mm) over the template's face-region vertices (``face_region``, default: the
+``face`` geometry of the template's regions file, else the fit region) whose true
+position lies within 2 mm of the scan surface:
+
+* registration: |registered - true| per vertex; mean and 95th percentile over all postures
+* rigid_only: the template aligned by landmarks + ICP only (similarity), the baseline
+* loo_basis: each non-neutral posture reconstructed by the PCA basis of the others
+  (projection of its registered offset), mapped back to its scan frame
+* marker_map: each non-neutral posture predicted from its scan's landmarks alone by the
+  marker map of a face model built from the other postures
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from render.errors import AvstimError
+from scans.align import Similarity, procrustes, robust_procrustes
+from scans.basis import build_face_model, deformation_modes
+from scans.intake import load_landmarks, load_scan
+from scans.register import register
+
+log = logging.getLogger(__name__)
+
+
+def subject_postures(folder: Path) -> list[str]:
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise AvstimError(f"{folder}: scan folder not found; pass --scans with a folder of <posture>.ply files")
+    names = sorted(p.name[: -len(".ply")] for p in folder.glob("*.ply"))
+    if "neutral" not in names:
+        raise AvstimError(f"{folder}: no neutral.ply; the folder needs a neutral scan (plus <posture>.ply files)")
+    return ["neutral"] + [n for n in names if n != "neutral"]
+
+
+def rigid_to(src_V: np.ndarray, dst_V: np.ndarray, idx: np.ndarray, n_iter: int = 4) -> Similarity:
+    """Rigid transform src -> dst over vertices idx, trimmed: the 60% best-agreeing vertices
+    (the parts of the face the posture did not move) decide."""
+    T = procrustes(src_V[idx], dst_V[idx], scale=False)
+    for _ in range(n_iter):
+        r = np.linalg.norm(T.apply(src_V[idx]) - dst_V[idx], axis=1)
+        keep = idx[r <= np.quantile(r, 0.6)]
+        T = procrustes(src_V[keep], dst_V[keep], scale=False)
+    return T
+
+
+def register_subject(template, folder: Path, *, postures=None, nicp_factory=None, progress=None) -> dict:
+    """Register every posture; the neutral first (template -> scan, with scale), the others
+    from the registered neutral.  Returns {posture: dict(registration, scan, landmarks)}."""
+    folder = Path(folder)
+    names = postures or subject_postures(folder)
+    if names[0] != "neutral":
+        names = ["neutral"] + [n for n in names if n != "neutral"]
+    out = {}
+    neutral_V = None
+    for name in names:
+        scan = load_scan(folder / f"{name}.ply")
+        lm = load_landmarks(folder / f"{name}.landmarks.json", required=template.landmark_names)
+        nicp = nicp_factory() if nicp_factory else None
+        reg = register(template, scan, lm, nicp=nicp, scale=neutral_V is None, start_vertices=neutral_V)
+        if neutral_V is None:
+            neutral_V = reg.vertices
+        out[name] = {"registration": reg, "scan": scan, "landmarks": lm}
+        if progress:
+            progress(name)
+    return out
+
+
+def postures_in_neutral_frame(template, regs: dict) -> dict:
+    """{posture: (offsets (N, 3) from the registered neutral, T posture->neutral frame)}."""
+    N = regs["neutral"]["registration"].vertices
+    idx = np.flatnonzero(template.fit_mask)
+    res = {}
+    for name, r in regs.items():
+        V = r["registration"].vertices
+        T = rigid_to(V, N, idx) if name != "neutral" else Similarity(np.eye(3), np.zeros(3))
+        res[name] = (T.apply(V) - N, T)
+    return res
+
+
+def _err(V, truth, sel):
+    return np.linalg.norm(V[sel] - truth[sel], axis=1)
+
+
+def evaluate_subject(template, folder: Path, *, postures=None, nicp_factory=None, face_region=None,
+                     progress=None, basis_variance: float = 0.999) -> dict:
+    folder = Path(folder)
+    regs = register_subject(template, folder, postures=postures, nicp_factory=nicp_factory, progress=progress)
+    if face_region is None:
+        face_region = template.info.get("face_region")
+    face = np.flatnonzero(template.fit_mask) if face_region is None else np.asarray(face_region)
+    truth, sel = {}, {}
+    for name, r in regs.items():
+        tp = folder / f"{name}.truth.npz"
+        if not tp.is_file():
+            raise AvstimError(f"{tp}: ground truth missing; 'scans evaluate' needs <posture>.truth.npz "
+                              "(use 'scans fit' for scans without truth)")
+        with np.load(tp) as z:
+            truth[name] = np.asarray(z["vertices"], np.float64)
+        if truth[name].shape != template.vertices.shape:
+            raise AvstimError(f"{tp}: field 'vertices' has shape {truth[name].shape}; the template has "
+                              f"{template.vertices.shape} — the truth must be in the template's topology")
+        d, _ = r["scan"].tree().query(truth[name][face])
+        sel[name] = face[d < 2.0]
+    per = {}
+    all_reg, all_rigid = [], []
+    for name, r in regs.items():
+        e = _err(r["registration"].vertices, truth[name], sel[name])
+        rig = register(template, r["scan"], r["landmarks"], method="similarity")
+        er = _err(rig.vertices, truth[name], sel[name])
+        all_reg.append(e)
+        all_rigid.append(er)
+        per[name] = {"registration_mean_mm": float(e.mean()), "registration_p95_mm": float(np.percentile(e, 95)),
+                     "rigid_only_mean_mm": float(er.mean()), "n_vertices": int(len(e)),
+                     "matched_vertices": int(r["registration"].matched.sum())}
+    off = postures_in_neutral_frame(template, regs)
+    N = regs["neutral"]["registration"].vertices
+    lm_names = template.landmark_names
+    lm_idx = template.landmark_index
+    loo, mm = [], []
+    others_all = [n for n in regs if n != "neutral"]
+    for name in others_all:
+        others = [n for n in others_all if n != name]
+        if not others:
+            break
+        P = np.stack([off[n][0] for n in others])
+        modes, _, _ = deformation_modes(P, variance=basis_variance)
+        O, T = off[name]
+        w = modes.reshape(len(modes), -1) @ O.ravel()
+        rec = T.inverse_apply(N + np.tensordot(w, modes, axes=1))
+        e = _err(rec, truth[name], sel[name])
+        loo.append(e)
+        per[name]["loo_basis_mean_mm"] = float(e.mean())
+        # marker map from the other postures; landmarks of this posture alone
+        tmpl_like = _TemplateLike(N, template)
+        fm = build_face_model(tmpl_like, dict(zip(lm_names, lm_idx)), {n: off[n][0] for n in others},
+                              variance=basis_variance, min_marker_mm=0.5)
+        pts = np.stack([regs[name]["landmarks"]["points"][n] for n in fm.marker_names])
+        Tl, _ = robust_procrustes(pts, N[fm.marker_vertex], scale=False)
+        offs = Tl.apply(pts) - N[fm.marker_vertex]
+        wv = fm.weights_from_marker_offsets(offs[None])[0]
+        pred = Tl.inverse_apply(fm.deform(wv))
+        e2 = _err(pred, truth[name], sel[name])
+        mm.append(e2)
+        per[name]["marker_map_mean_mm"] = float(e2.mean())
+    reg_all = np.concatenate(all_reg)
+    res = {"subject": str(folder), "template": str(template.path), "postures": list(regs),
+           "registration_mean_mm": float(reg_all.mean()), "registration_p95_mm": float(np.percentile(reg_all, 95)),
+           "rigid_only_mean_mm": float(np.concatenate(all_rigid).mean()),
+           "loo_basis_mean_mm": float(np.concatenate(loo).mean()) if loo else None,
+           "marker_map_mean_mm": float(np.concatenate(mm).mean()) if mm else None,
+           "per_posture": per,
+           "metric": "per-vertex distance to the true position over template face-region vertices whose "
+                     "true position lies within 2 mm of the scan surface (nearest scan vertex)"}
+    return res
+
+
+class _TemplateLike:
+    def __init__(self, vertices, template):
+        self.vertices = vertices
+        self.faces = template.faces[template.face_part >= 0]
+        self.face_part = template.face_part[template.face_part >= 0]
+        self.part_names = template.part_names
+
+
+def write_json(path: Path, data: dict) -> None:
+    import os
+    import tempfile
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=path.parent)
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=1)
+    os.replace(tmp, path)

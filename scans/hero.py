@@ -1,0 +1,263 @@
+"""One neutral textured scan -> a talking face (issue 5, item 4).
+
+1. The template (e.g. ICT-FaceKit neutral, with its mouth socket, teeth and eyes) is
+   registered to the scan (:func:`scans.register.register`; landmarks from the scan's
+   landmark file, or derived by a similarity alignment from a few anchor points,
+   :func:`landmarks_by_alignment`).
+2. The template's posture set (offsets in its own topology, e.g. ICT's expression
+   shapes) is transferred onto the fitted face: each offset is carried by the
+   template -> scan similarity (rotation and size).  The fitted face shares the template's
+   topology, so this is per-vertex offset transfer (deformation transfer in the sense of
+   Sumner & Popovic 2004 reduces to it when source and target share a mesh; the local
+   deformation gradients are not re-solved here).
+3. Texture: every fitted template vertex gets the UV of its closest point on the scan, so
+   the face model indexes the scan's own albedo image (``uv`` + ``texture``).  The
+   template's teeth, eyes and mouth interior keep their own parts/materials.  This is a
+   UV transfer, not a bake into the template's UV layout: pymeshlab's bake filter
+   (``transfer_attributes_to_texture_per_vertex``, 'Texture Color') segfaults on
+   meshes built from arrays in pymeshlab 2023.12 here; triangles whose corners land in
+   different charts of the scan's atlas are counted in ``provenance['uv_transfer']``.
+4. The basis is built as for registered scans (:func:`scans.basis.build_face_model`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+
+from render.errors import AvstimError
+from scans.align import icp, procrustes
+from scans.basis import build_face_model
+from scans.facemodel import FaceModel
+
+log = logging.getLogger(__name__)
+
+# postures of the hero face: ICT-FaceKit expression names -> weight (speech-relevant mouth shapes)
+HERO_POSTURES = {
+    "jawOpen": {"jawOpen": 1.0},
+    "mouthFunnel": {"mouthFunnel": 1.0},
+    "mouthPucker": {"mouthPucker": 1.0},
+    "mouthSmile": {"mouthSmile_L": 1.0, "mouthSmile_R": 1.0},
+    "mouthStretch": {"mouthStretch_L": 1.0, "mouthStretch_R": 1.0},
+    "mouthRollLower": {"mouthRollLower": 1.0},
+    "mouthRollUpper": {"mouthRollUpper": 1.0},
+    "mouthClose": {"jawOpen": 0.5, "mouthClose": 0.5},
+    "mouthLowerDown": {"mouthLowerDown_L": 1.0, "mouthLowerDown_R": 1.0},
+    "mouthUpperUp": {"mouthUpperUp_L": 1.0, "mouthUpperUp_R": 1.0},
+    "mouthPress": {"mouthPress_L": 1.0, "mouthPress_R": 1.0},
+    "mouthShrugLower": {"mouthShrugLower": 1.0},
+}
+
+
+def landmarks_by_alignment(template, scan, anchors: dict) -> dict:
+    """Scan landmarks for every template landmark from a similarity alignment.
+
+    anchors : {template landmark name or 'mean:a,b': scan point (3,) mm}, at least 3 —
+    e.g. the nose tip and the eye centres read off the scan.  The template is aligned by
+    those, refined by trimmed similarity ICP, and each template landmark vertex is
+    moved to its nearest scan vertex.  Returns a landmark dict as load_landmarks does.
+    """
+    src, dst = [], []
+    for key, p in anchors.items():
+        names = key[5:].split(",") if key.startswith("mean:") else [key]
+        src.append(np.mean([template.vertices[template.landmarks[n]] for n in names], axis=0))
+        dst.append(np.asarray(p, float))
+    if len(src) < 3:
+        raise AvstimError("landmarks_by_alignment: needs >= 3 anchor points")
+    T = procrustes(np.array(src), np.array(dst), scale=True)
+    fit = template.vertices[template.fit_mask]
+    T = icp(fit, scan, init=T, scale=True, keep=0.6, max_dist=20.0)
+    T = icp(fit, scan, init=T, scale=True, keep=0.6, max_dist=6.0)
+    P = T.apply(template.vertices[template.landmark_index])
+    _, j = scan.tree().query(P)
+    pts = {n: scan.vertices[jj] for n, jj in zip(template.landmark_names, j)}
+    return {"points": pts, "in_scan": {n: True for n in pts}, "alignment": T}
+
+
+def transfer_postures(template_offsets: dict, alignment) -> dict:
+    """Template-topology offsets {name: (N, 3)} carried by the template -> scan similarity."""
+    return {k: alignment.s * np.asarray(v) @ alignment.R.T for k, v in template_offsets.items()}
+
+
+def ict_postures(expressions_npz: Path, postures: dict = HERO_POSTURES, scale_to_mm: float = 10.0) -> dict:
+    with np.load(expressions_npz) as z:
+        names = [str(n) for n in z["names"]]
+        off = z["offsets"]
+    out = {}
+    for pname, mix in postures.items():
+        missing = [e for e in mix if e not in names]
+        if missing:
+            raise AvstimError(f"{expressions_npz}: expressions {missing} missing (field 'names')")
+        out[pname] = scale_to_mm * sum(w * off[names.index(e)].astype(np.float64) for e, w in mix.items())
+    return out
+
+
+def transfer_uv(scan, fitted_V: np.ndarray, faces: np.ndarray, *, max_dist_mm: float = 10.0):
+    """Per-vertex UVs (N, 2) image-top into the scan's own texture for the fitted template:
+    the closest point on the scan (barycentric on the nearest vertex's triangles).
+
+    Returns (uv, info); info counts template triangles whose corners land in different
+    scan UV charts (their texture is stretched across the scan's atlas) and vertices
+    farther than max_dist_mm from the scan (inside the mouth / eyes: uv of the nearest
+    point anyway, those parts have their own materials)."""
+    import scipy.sparse as sp
+
+    if scan.uv is None:
+        raise AvstimError(f"{scan.path}: the scan has no texture coordinates; pass a textured scan")
+    V, F, UV = scan.vertices, scan.faces, scan.uv
+    d, j = scan.tree().query(fitted_V)
+    # vertex -> incident triangles
+    inc = sp.csr_matrix((np.ones(F.size), (F.ravel(), np.repeat(np.arange(len(F)), 3))), shape=(len(V), len(F)))
+    best_uv = UV[j].copy()
+    best_d = d.copy()
+    rows = inc[j]
+    r, c = rows.nonzero()
+    A, B, C = V[F[c, 0]], V[F[c, 1]], V[F[c, 2]]
+    P = fitted_V[r]
+    # barycentric of P projected onto the triangle plane, clamped to the triangle
+    v0, v1, v2 = B - A, C - A, P - A
+    d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
+    d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
+    den = np.maximum(d00 * d11 - d01 ** 2, 1e-12)
+    bv = (d11 * d20 - d01 * d21) / den
+    bw = (d00 * d21 - d01 * d20) / den
+    bu = 1 - bv - bw
+    bary = np.clip(np.c_[bu, bv, bw], 0, None)
+    bary /= bary.sum(1, keepdims=True)
+    Q = bary[:, :1] * A + bary[:, 1:2] * B + bary[:, 2:] * C
+    dist = np.linalg.norm(P - Q, axis=1)
+    order = np.lexsort((dist, r))
+    first = order[np.r_[True, r[order][1:] != r[order][:-1]]]
+    better = dist[first] < best_d[r[first]]
+    k = first[better]
+    best_uv[r[k]] = (bary[k, :1] * UV[F[c[k], 0]] + bary[k, 1:2] * UV[F[c[k], 1]] + bary[k, 2:] * UV[F[c[k], 2]])
+    best_d[r[k]] = dist[k]
+    span = np.ptp(best_uv[faces], axis=1).max(1)
+    info = {"max_uv_span_faces": int((span > 0.05).sum()), "faces": int(len(faces)),
+            "far_vertices": int((best_d > max_dist_mm).sum())}
+    return best_uv, info
+
+
+def talking_face(template, scan, landmarks: dict, template_postures: dict, *,
+                 nicp=None, provenance: dict | None = None):
+    """FaceModel (uv + texture when the scan has them) and the Registration."""
+    from scans.register import register
+
+    reg = register(template, scan, landmarks, nicp=nicp, scale=True)
+    post = transfer_postures(template_postures, reg.alignment)
+    keep = np.flatnonzero(template.face_part >= 0)
+
+    class _M:
+        vertices = reg.vertices
+        faces = template.faces[keep]
+        face_part = template.face_part[keep]
+        part_names = template.part_names
+
+    prov = dict(provenance or {})
+    prov.update({"scan": str(scan.path), "template": str(template.path),
+                 "posture_transfer": "template offsets carried by the template->scan similarity"})
+    face = build_face_model(_M, template.landmarks, post, provenance=prov, min_marker_mm=0.5)
+    if scan.uv is not None and scan.texture is not None:
+        uv, info = transfer_uv(scan, reg.vertices, template.faces[keep])
+        face.uv, face.texture = uv, str(scan.texture)
+        face.provenance["uv_transfer"] = info
+        log.info("%s: uv transferred; %d of %d triangles straddle scan UV charts", scan.path,
+                 info["max_uv_span_faces"], info["faces"])
+    return face, reg
+
+
+# Lee Perry-Smith scan (../shared/data/scans/leeperrysmith, CC BY 3.0): file units -> mm from
+# its README (1 unit ~ 4.8-5 cm from anatomy) and anchor points read off the mesh (file units):
+# nose tip = the max-z point; eye centres = front of the closed-lid pockets (x = +0.55 / -0.71,
+# y ~ 1.7); chin on the midline at y ~ -0.8.
+LPS_MM_PER_UNIT = 48.0
+LPS_ANCHORS_UNITS = {
+    "nose_tip": (-0.088, 1.097, 2.590),
+    "mean:eye_inner_L,eye_outer_L": (0.502, 1.763, 1.963),
+    "mean:eye_inner_R,eye_outer_R": (-0.720, 1.814, 1.967),
+    "chin": (-0.081, -0.765, 1.467),
+}
+LPS_ATTRIBUTION = ('"Infinite, 3D Head Scan" by Lee Perry-Smith (Infinite-Realities, www.ir-ltd.net), based on a '
+                   "work at www.triplegangers.com, licensed under CC BY 3.0 "
+                   "(https://creativecommons.org/licenses/by/3.0/). Changes: template mesh fitted to it, "
+                   "texture mapped onto the fitted template, deformed into mouth postures.")
+
+
+def build_lee_perry_smith(shared: Path, out_dir: Path, *, nicp=None) -> tuple[FaceModel, Path, dict]:
+    """The hero face: ICT-FaceKit template fitted to the Lee Perry-Smith scan, ICT mouth
+    postures transferred, albedo by UV transfer.  Writes out_dir/lps_face.npz (uv into the scan's Map-COL.jpg)."""
+    from scans.intake import load_scan
+    from scans.template import load_template
+
+    lps = Path(shared) / "data" / "scans" / "leeperrysmith"
+    ict = Path(shared) / "data" / "scans" / "ict-facekit"
+    sim_lm = Path(shared) / "data" / "scan-sim" / "landmarks_template.json"
+    scan = load_scan(lps / "LeePerrySmith.glb", units=LPS_MM_PER_UNIT, texture=(lps / "Map-COL.jpg").resolve())
+    tpl = load_template(ict / "neutral.obj", sim_lm)
+    anchors = {k: np.asarray(v) * LPS_MM_PER_UNIT for k, v in LPS_ANCHORS_UNITS.items()}
+    lm = landmarks_by_alignment(tpl, scan, anchors)
+    from scans.nicp import NonRigidICP
+
+    est = nicp or NonRigidICP(landmark_weight=1.0, stiffness=(50.0, 20.0, 10.0, 5.0, 3.0),
+                              max_dist_mm=(15.0, 10.0, 6.0, 4.0, 3.0), n_inner=4, backward_weight=0.0)
+    out_dir = Path(out_dir)
+    ict_post = ict_postures(ict / "expressions.npz")
+    face, reg = talking_face(tpl, scan, lm, ict_post, nicp=est,
+                             provenance={"attribution": LPS_ATTRIBUTION, "ict_facekit": "MIT, (c) 2020 USC ICT"})
+    to_model_frame(face)
+    path = face.save(out_dir / "lps_face.npz")
+    return face, path, transfer_postures(ict_post, reg.alignment)
+
+
+def to_model_frame(face: FaceModel, origin_marker: str = "nose_bridge") -> FaceModel:
+    """Move the face so the nose bridge is the origin (the model frame the renderer's
+    cameras aim at); the scan's axes already are the model's (+x left, +y up, +z front)."""
+    if origin_marker in face.marker_names:
+        face.vertices = face.vertices - face.vertices[face.marker_vertex[face.marker_names.index(origin_marker)]]
+    return face
+
+
+SHEET_POSTURES = ("neutral", "jawOpen", "mouthFunnel", "mouthPucker", "mouthSmile", "mouthStretch")
+
+
+def contact_sheet(face: FaceModel, postures: dict, out_png: Path, *, names=SHEET_POSTURES, width: int = 192,
+                  height: int = 240, spp: int = 32, scene: str = "perception") -> Path:
+    """Render the face in each posture (weights from the posture's marker offsets through
+    the marker map, as a track would drive it) with render.frames.FaceRenderer; write one
+    row of frames as an sRGB PNG."""
+    from render import backend
+    from render.frames import FaceRenderer
+    from render.output import to_display
+    from scenes import presets
+
+    spec = presets.get(scene, width=width, height=height, spp=spp)
+    spec["camera"] = dict(spec["camera"], distance_mm=480.0, target=[0.0, -45.0, 0.0])
+    r = FaceRenderer(face, spec)
+    white = float(presets.reference_white(spec).mean())
+    tiles = []
+    for i, name in enumerate(names):
+        off = np.zeros((len(face.marker_names), 3)) if name == "neutral" else postures[name][face.marker_vertex]
+        w = face.weights_from_marker_offsets(off[None])[0]
+        img = r.render(face.deform(w), seed=i)
+        tiles.append(to_display(img, white=white)[0])
+    sheet = np.concatenate(tiles, axis=1)
+    mi = backend.mitsuba("rgb")
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_png.with_name(".tmp-" + out_png.name)
+    mi.Bitmap(np.ascontiguousarray(sheet)).write(str(tmp))
+    os.replace(tmp, out_png)
+    return out_png
+
+
+if __name__ == "__main__":  # python -m scans.hero SHARED OUT_DIR [SHEET.png]
+    import sys
+
+    logging.basicConfig(level=logging.INFO)
+    f, p, post = build_lee_perry_smith(Path(sys.argv[1]), Path(sys.argv[2]))
+    print(f"wrote {p}: {len(f.vertices)} vertices, {f.n_modes} modes; uv transfer {f.provenance.get('uv_transfer')}")
+    if len(sys.argv) > 3:
+        print("wrote", contact_sheet(f, post, Path(sys.argv[3])))

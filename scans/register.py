@@ -1,0 +1,111 @@
+"""Registration of a template (any topology, named landmark vertices) to a scan.
+
+Steps: (1) similarity from the template's landmark vertices to the scan's landmarks
+(robust Procrustes, :mod:`scans.align`), (2) trimmed ICP on the fit region, (3) non-rigid
+fitting of the fit region (``method='nicp'``: optimal-step non-rigid ICP,
+:mod:`scans.nicp`; ``'rigid'`` / ``'similarity'`` stop after step 2), (4) the rest of the
+template (mouth socket, teeth, eyes) carried along by the nearest fitted vertices'
+affine transforms.  Nothing here uses a statistical face model: the template and the
+scan need share nothing but landmark names.
+
+A template already fitted to the same person (the registered neutral) is the natural
+starting point for that person's other postures (``scale=False``: the person's size is
+known).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from render.errors import AvstimError
+from scans.align import Similarity, icp, robust_procrustes
+from scans.intake import check_landmarks_on_surface
+from scans.nicp import NonRigidICP
+
+log = logging.getLogger(__name__)
+
+METHODS = ("nicp", "rigid", "similarity")
+
+
+@dataclass
+class Registration:
+    """vertices (N, 3) mm, the whole template in the scan frame; alignment: template -> scan
+    similarity of steps 1-2; matched (N,) bool: fitted vertices that found the scan."""
+
+    vertices: np.ndarray
+    alignment: Similarity
+    matched: np.ndarray
+    info: dict = field(default_factory=dict)
+
+
+def _carry_along(template_V, fit_idx, nicp: NonRigidICP, aligned_V, k: int = 6) -> np.ndarray:
+    """Positions of the non-fitted vertices from the nearest fitted vertices' affines."""
+    rest = np.setdiff1d(np.arange(len(template_V)), fit_idx)
+    out = np.empty_like(aligned_V)
+    out[fit_idx] = nicp.vertices_
+    if len(rest):
+        d, nn = cKDTree(aligned_V[fit_idx]).query(aligned_V[rest], k=k)
+        w = 1.0 / np.maximum(d, 1e-6) ** 2
+        w /= w.sum(1, keepdims=True)
+        out[rest] = nicp.transform_points(aligned_V[rest], nn, w)
+    return out
+
+
+def register(template, scan, landmarks: dict, *, method: str = "nicp", scale: bool = True,
+             nicp: NonRigidICP | None = None, start_vertices: np.ndarray | None = None,
+             callback=None) -> Registration:
+    """Register ``template`` (scans.template.Template) to ``scan`` (scans.intake.Scan).
+
+    landmarks : {"points": {name: (3,)}, "in_scan": {...}} from scans.intake.load_landmarks
+    start_vertices : (N, 3) template-topology vertices to start from instead of the template's
+        own (e.g. this person's registered neutral)
+    """
+    if method not in METHODS:
+        raise AvstimError(f"method={method!r}: valid registration methods are {', '.join(METHODS)}")
+    V = np.asarray(template.vertices if start_vertices is None else start_vertices, np.float64)
+    if V.shape != template.vertices.shape:
+        raise AvstimError(f"start_vertices {V.shape}; expected {template.vertices.shape}")
+    names = [n for n in template.landmarks if n in landmarks["points"]]
+    missing = [n for n in template.landmarks if n not in landmarks["points"]]
+    if missing:
+        raise AvstimError(f"{scan.path}: its landmark file lacks {missing}, which the template names; add them "
+                          "or drop them from the template landmark file")
+    dist = check_landmarks_on_surface(scan, landmarks, where=str(scan.path))
+    src = V[[template.landmarks[n] for n in names]]
+    dst = np.stack([landmarks["points"][n] for n in names])
+    T, inl = robust_procrustes(src, dst, scale=scale)
+    fit_idx = np.flatnonzero(template.fit_mask)
+    fit_V = V[fit_idx]
+    Tn = icp(fit_V, scan, init=T, scale=scale and method != "rigid",
+             normals=None, keep=0.7, max_dist=15.0)
+    Tn = icp(fit_V, scan, init=Tn, scale=scale and method != "rigid", keep=0.7, max_dist=5.0)
+    aligned = Tn.apply(V)
+    info = {"method": method, "scale": Tn.s, "landmark_inliers": int(inl.sum()), "landmarks": len(names),
+            "landmark_surface_mm": dist}
+    if method != "nicp":
+        d, _ = scan.tree().query(aligned[fit_idx])
+        matched = np.zeros(len(V), bool)
+        matched[fit_idx] = d < 2.0
+        return Registration(vertices=aligned, alignment=Tn, matched=matched, info=info)
+    # faces of the fit region, re-indexed
+    local = np.full(len(V), -1)
+    local[fit_idx] = np.arange(len(fit_idx))
+    F = template.faces[(local[template.faces] >= 0).all(1)]
+    F = local[F]
+    # landmark term: the scan's landmarks, without those far off the surface (misplaced)
+    use = [i for i, n in enumerate(names) if local[template.landmarks[n]] >= 0 and dist.get(n, 0.0) < 10.0]
+    li = local[[template.landmarks[names[i]] for i in use]]
+    lt = dst[use]
+    est = nicp or NonRigidICP()
+    est.fit(aligned[fit_idx], F, scan, landmark_index=li, landmark_target=lt, callback=callback)
+    out = _carry_along(V, fit_idx, est, aligned)
+    matched = np.zeros(len(V), bool)
+    matched[fit_idx] = est.matched_
+    info["nicp"] = est.history_[-1]
+    log.info("%s: registered, %d/%d fitted vertices matched, median distance %.3f mm", scan.path,
+             est.matched_.sum(), len(fit_idx), est.history_[-1]["median_dist_mm"])
+    return Registration(vertices=out, alignment=Tn, matched=matched, info=info)

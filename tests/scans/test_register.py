@@ -1,0 +1,96 @@
+"""Registration: a template and a scan that share no model and no topology."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from render.errors import AvstimError
+from scans.align import procrustes, robust_procrustes
+from scans.intake import load_scan
+from scans.nicp import NonRigidICP
+from scans.register import register
+from scans.template import from_arrays
+from tests.scans.conftest import face_like, write_ply
+
+
+def _affine():
+    R = Rotation.from_euler("xyz", [4, -6, 3], degrees=True).as_matrix()
+    A = R @ np.diag([1.08, 0.93, 1.05])
+    return A, np.array([3.0, -7.0, 12.0])
+
+
+def _case(tmp_path, hole=True):
+    V, F = face_like(subdiv=4)
+    lm_idx = [int(np.argmin(np.linalg.norm(V - p, axis=1))) for p in
+              90 * np.array([[0, 0, 1], [0.5, 0, 0.85], [-0.5, 0, 0.85], [0, 0.5, 0.85], [0, -0.5, 0.85],
+                             [0.6, 0.6, 0.5], [-0.6, -0.6, 0.5], [0.6, -0.6, 0.5]])]
+    tpl = from_arrays(V, F, {f"m{i}": j for i, j in enumerate(lm_idx)})
+    A, t = _affine()
+    Vs, Fs = face_like(subdiv=6)  # another tessellation: no scan vertex is a template vertex
+    Vs = Vs @ A.T + t
+    if hole:  # a 20 mm hole in the middle of one side
+        c = np.array([40.0, 20.0, 0.0]) @ A.T + t + [0, 0, 75]
+        keep = ~(np.linalg.norm(Vs[Fs] - c, axis=2) < 12).any(1)
+        Fs = Fs[keep]
+    rng = np.random.default_rng(0)
+    p = write_ply(tmp_path / "scan.ply", Vs + rng.normal(0, 0.05, Vs.shape), Fs)
+    truth = V @ A.T + t
+    pts = {f"m{i}": truth[j] + rng.normal(0, 0.1, 3) for i, j in enumerate(lm_idx)}
+    return tpl, load_scan(p, max_hole_edges=0), {"points": pts, "in_scan": {}}, truth
+
+
+def test_nicp_recovers_an_affine_stretch(tmp_path):
+    tpl, scan, lm, truth = _case(tmp_path)
+    rig = register(tpl, scan, lm, method="similarity")
+    reg = register(tpl, scan, lm, nicp=NonRigidICP(stiffness=(20.0, 5.0, 2.0), max_dist_mm=(15, 6, 3), n_inner=10,
+                                                   backward_weight=0.0))
+    e_rig = np.linalg.norm(rig.vertices - truth, axis=1).mean()
+    e = np.linalg.norm(reg.vertices - truth, axis=1)
+    assert e_rig > 1.5, e_rig  # the stretch is not a similarity
+    assert e.mean() < 0.5 and e.mean() < e_rig / 4, (e.mean(), e_rig)
+    assert reg.matched.sum() < len(truth)  # vertices over the hole found no partner
+
+
+def test_procrustes_exact_and_robust():
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(12, 3)) * 50
+    R = Rotation.from_euler("z", 20, degrees=True).as_matrix()
+    Y = 1.1 * X @ R.T + [1, 2, 3]
+    T = procrustes(X, Y)
+    assert T.s == pytest.approx(1.1) and np.allclose(T.apply(X), Y)
+    Y[0] += 40  # one landmark moved (an expression): dropped by the robust fit
+    T2, keep = robust_procrustes(X, Y, scale=True)
+    assert not keep[0] and keep[1:].all() and np.allclose(T2.apply(X[1:]), Y[1:])
+
+
+def test_register_errors(tmp_path):
+    tpl, scan, lm, _ = _case(tmp_path, hole=False)
+    with pytest.raises(AvstimError, match="valid registration methods are nicp, rigid, similarity"):
+        register(tpl, scan, lm, method="tps")
+    short = {"points": {k: v for k, v in lm["points"].items() if k != "m3"}, "in_scan": {}}
+    with pytest.raises(AvstimError, match=r"lacks \['m3'\]"):
+        register(tpl, scan, short)
+    far = {"points": {k: v + 300 for k, v in lm["points"].items()}, "in_scan": {}}
+    with pytest.raises(AvstimError, match="off the scan surface"):
+        register(tpl, scan, far)
+
+
+def test_scan_sim_subject(scan_sim, ict, tmp_path):
+    """A real scan-sim subject through the evaluate CLI (short schedule, 3 postures)."""
+    import json
+
+    from render.cli import main
+
+    out = tmp_path / "ev.json"
+    rc = main(["scans", "evaluate", "--scans", str(scan_sim / "sim01"), "--template", str(ict / "neutral.obj"),
+               "--template-landmarks", str(scan_sim / "landmarks_template.json"), "--json", str(out),
+               "--postures", "neutral,jawOpen,mouthSmile", "--fast"])
+    assert rc == 0
+    r = json.loads(out.read_text())
+    for k in ("registration_mean_mm", "registration_p95_mm", "loo_basis_mean_mm", "marker_map_mean_mm",
+              "rigid_only_mean_mm", "per_posture"):
+        assert k in r
+    assert set(r["per_posture"]) == {"neutral", "jawOpen", "mouthSmile"}
+    # the non-rigid fit must beat landmark+ICP alignment by far
+    assert r["registration_mean_mm"] < 0.5 * r["rigid_only_mean_mm"]
+    assert r["per_posture"]["neutral"]["n_vertices"] > 3000
