@@ -15,11 +15,11 @@ from __future__ import annotations
 import functools
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from render.atomic import load_npz, save_npz
 from render.errors import AvstimError
 
 MODEL_FORMAT = "avstim-estimator/1"
@@ -56,28 +56,13 @@ def save_model(estimator, path: str | os.PathLike, *, meta: dict | None = None) 
     arrays["class"] = np.array(type(estimator).__name__)
     arrays["params"] = np.array(json.dumps({k: _jsonable(v) for k, v in estimator.get_params().items()}))
     arrays["meta"] = np.array(json.dumps(meta or {}))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=path.parent)
-    os.close(fd)
-    try:
-        np.savez_compressed(tmp, **arrays)
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; shipped models must be readable by all
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return save_npz(path, arrays, compressed=True)
 
 
 def load_model(path: str | os.PathLike):
     """Read an estimator written by :func:`save_model`; its ``meta`` dict is set as ``.meta``."""
     path = Path(path)
-    if not path.is_file():
-        raise AvstimError(f"{path}: model file not found; {RETRAIN_HINT}")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except Exception as exc:  # noqa: BLE001
-        raise AvstimError(f"{path}: not a readable model file ({exc.__class__.__name__}); {RETRAIN_HINT}") from None
+    data = load_npz(path, what="model file", fix=RETRAIN_HINT)
     if str(data.get("format", "")) != MODEL_FORMAT:
         raise AvstimError(f"{path}: field 'format' is {str(data.get('format', 'missing'))!r}, "
                           f"expected {MODEL_FORMAT!r}; {RETRAIN_HINT}")

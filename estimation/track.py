@@ -16,12 +16,12 @@ Conventions (those of ``../shared/data/grid_s1``):
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from render.atomic import load_npz, save_npz
 from render.errors import AvstimError
 
 TRACK_FORMAT = "avstim-track/1"
@@ -105,41 +105,16 @@ class FaceTrack:
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write atomically (temp file + rename) to ``path`` (.npz)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=path.parent)
-        os.close(fd)
-        try:
-            np.savez(
-                tmp,
-                format=np.array(TRACK_FORMAT),
-                fps=np.float64(self.fps),
-                face_pcs=self.face_pcs,
-                head_pose=self.head_pose,
-                head_pose_names=np.array(HEAD_POSE_NAMES),
-                pca_mean=self.pca_mean,
-                pca_basis=self.pca_basis,
-                marker_names=np.array(self.marker_names),
-                source=np.array(self.source),
-            )
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        return save_npz(path, {
+            "format": np.array(TRACK_FORMAT), "fps": np.float64(self.fps), "face_pcs": self.face_pcs,
+            "head_pose": self.head_pose, "head_pose_names": np.array(HEAD_POSE_NAMES), "pca_mean": self.pca_mean,
+            "pca_basis": self.pca_basis, "marker_names": np.array(self.marker_names), "source": np.array(self.source)})
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "FaceTrack":
         """Read a track file; bad content raises :class:`AvstimError` naming file and field."""
         path = Path(path)
-        if not path.is_file():
-            raise AvstimError(f"{path}: track file not found; pass an existing .npz made by 'avstim estimate run'")
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                data = {k: z[k] for k in z.files}
-        except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user error
-            raise AvstimError(f"{path}: not a readable .npz track file ({exc.__class__.__name__}); "
-                              "make one with 'avstim estimate run'") from None
+        data = load_npz(path, what=".npz track file", fix="make one with 'avstim estimate run'")
         required = ("fps", "face_pcs", "head_pose", "pca_mean", "pca_basis", "marker_names")
         for key in required:
             if key not in data:

@@ -49,3 +49,40 @@ def write_text(path: str | os.PathLike, text: str) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_text(text)
     return Path(path)
+
+
+def save_npz(path: str | os.PathLike, arrays: dict, *, compressed: bool = False) -> Path:
+    """``np.savez`` (or ``savez_compressed``) of ``arrays`` to ``path``, atomically."""
+    import numpy as np
+
+    with atomic_path(path, suffix=".npz") as tmp:
+        (np.savez_compressed if compressed else np.savez)(tmp, **arrays)
+    return Path(path)
+
+
+def load_npz(path: str | os.PathLike, *, what: str, fix: str) -> dict:
+    """All arrays of an ``.npz`` (no pickle) as a dict; a missing or unreadable file raises
+    :class:`AvstimError` naming the file, ``what`` it should be and the ``fix``."""
+    import numpy as np
+
+    from render.errors import AvstimError
+
+    path = Path(path)
+    if not path.is_file():
+        raise AvstimError(f"{path}: {what} not found; {fix}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user error
+        raise AvstimError(f"{path}: not a readable {what} ({exc.__class__.__name__}); {fix}") from None
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """sha256 hex digest of a file, read in 1 MiB blocks."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from render import backend
+from render.atomic import sha256_file
 from render.errors import AvstimError
 from render.frames import FaceRenderer, frame_seed
 from render.output import publish, to_display, write_exr
@@ -27,14 +28,6 @@ from scans.facemodel import FaceModel, grid_to_model
 from scenes import presets
 
 log = logging.getLogger(__name__)
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _face_size(points: np.ndarray) -> float:

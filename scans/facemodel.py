@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from render.atomic import save_npz
 from render.errors import AvstimError
 
 FACE_FORMAT = "avstim-face/1"
@@ -134,28 +134,18 @@ class FaceModel:
 
     # ------------------------------------------------------------------ files
     def save(self, path: str | os.PathLike) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=path.parent)
-        os.close(fd)
-        try:
-            extra = {}
-            if self.uv is not None:
-                extra["uv"] = self.uv.astype(np.float32)
-            if self.texture is not None:
-                extra["texture"] = np.array(str(self.texture))
-            np.savez_compressed(
-                tmp, **extra, format=np.array(FACE_FORMAT), vertices=self.vertices.astype(np.float32),
-                faces=self.faces.astype(np.int32), face_part=self.face_part.astype(np.int8),
-                part_names=np.array(self.part_names), modes=self.modes.astype(np.float32),
-                marker_vertex=self.marker_vertex.astype(np.int32), marker_names=np.array(self.marker_names),
-                marker_map=self.marker_map, marker_map_bias=self.marker_map_bias,
-                weight_limit=self.weight_limit, provenance=np.array(json.dumps(self.provenance)))
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        extra = {}
+        if self.uv is not None:
+            extra["uv"] = self.uv.astype(np.float32)
+        if self.texture is not None:
+            extra["texture"] = np.array(str(self.texture))
+        return save_npz(path, dict(
+            extra, format=np.array(FACE_FORMAT), vertices=self.vertices.astype(np.float32),
+            faces=self.faces.astype(np.int32), face_part=self.face_part.astype(np.int8),
+            part_names=np.array(self.part_names), modes=self.modes.astype(np.float32),
+            marker_vertex=self.marker_vertex.astype(np.int32), marker_names=np.array(self.marker_names),
+            marker_map=self.marker_map, marker_map_bias=self.marker_map_bias,
+            weight_limit=self.weight_limit, provenance=np.array(json.dumps(self.provenance))), compressed=True)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "FaceModel":

@@ -16,10 +16,9 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import tempfile
 from pathlib import Path
 
+from render.atomic import write_text as _atomic_write_text
 from render.errors import AvstimError
 
 from .methods import DEFAULT_EMG_METHOD, EMG_METHODS
@@ -27,18 +26,6 @@ from .pipeline import track_from_emg  # noqa: F401  (public: used by 'estimate r
 from .train import train_all_emg  # noqa: F401  (public: used by 'estimate train')
 
 log = logging.getLogger(__name__)
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=path.suffix, dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _data_dir(p: str) -> Path:

@@ -16,11 +16,11 @@ from __future__ import annotations
 import functools
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from render.atomic import load_npz, save_npz
 from render.errors import AvstimError
 
 EMG_MODEL_FORMAT = "avstim-emg-estimator/1"
@@ -54,28 +54,13 @@ def save_emg_model(estimator, path, *, meta: dict | None = None) -> Path:
     arrays["class"] = np.array(type(estimator).__name__)
     arrays["params"] = np.array(json.dumps({k: _jsonable(v) for k, v in estimator.get_params().items()}))
     arrays["meta"] = np.array(json.dumps(_jsonable(meta or {})))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=path.parent)
-    os.close(fd)
-    try:
-        np.savez_compressed(tmp, **arrays)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return save_npz(path, arrays, compressed=True)
 
 
 def load_emg_model(path):
     """Read a file written by :func:`save_emg_model`; ``meta`` is set as ``.meta``."""
     path = Path(path)
-    if not path.is_file():
-        raise AvstimError(f"{path}: EMG model file not found; {RETRAIN_HINT}")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except Exception as exc:  # noqa: BLE001
-        raise AvstimError(f"{path}: not a readable EMG model file ({exc.__class__.__name__}); {RETRAIN_HINT}") from None
+    data = load_npz(path, what="EMG model file", fix=RETRAIN_HINT)
     if str(data.get("format", "")) != EMG_MODEL_FORMAT:
         raise AvstimError(f"{path}: field 'format' is {str(data.get('format', 'missing'))!r}, expected "
                           f"{EMG_MODEL_FORMAT!r}; {RETRAIN_HINT}")

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from render.atomic import sha256_file  # noqa: F401  (re-exported for the farm modules)
 from render.errors import AvstimError
 from render.farm import conditions as cond
 from render.farm.spec import Job, Stimulus, _slug, noise_path
@@ -39,14 +40,6 @@ def sha256_bytes(*parts) -> str:
         else:
             h.update(json.dumps(p, sort_keys=True, default=str).encode())
         h.update(b"\0")
-    return h.hexdigest()
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
     return h.hexdigest()
 
 
