@@ -136,23 +136,3 @@ def register(subparsers) -> argparse.ArgumentParser:
 
     add_commands(sub)
     return p
-
-
-def main(argv=None) -> int:
-    """Stand-alone entry (``python -m estimation.cli estimate ...``) until the main CLI exists."""
-    import sys
-
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    parser = argparse.ArgumentParser(prog="avstim")
-    sub = parser.add_subparsers(dest="command", required=True)
-    register(sub)
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args))
-    except AvstimError as exc:
-        print(f"avstim: error: {exc}", file=sys.stderr)
-        return exc.exit_code
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

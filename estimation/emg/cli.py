@@ -89,23 +89,3 @@ def add_commands(estimate_subparsers) -> None:
     r.add_argument("--fps", type=float, default=None, help="frame rate (default: the file's, else 25)")
     r.add_argument("--method", default=DEFAULT_EMG_METHOD, choices=EMG_METHODS, help="EMG estimator")
     r.set_defaults(func=cmd_run_emg)
-
-
-def main(argv=None) -> int:
-    """Stand-alone entry: ``python -m estimation.emg.cli {evaluate-emg,train-emg,run-emg} ...``."""
-    import sys
-
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    parser = argparse.ArgumentParser(prog="avstim estimate")
-    sub = parser.add_subparsers(dest="estimate_command", required=True)
-    add_commands(sub)
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args))
-    except AvstimError as exc:
-        print(f"avstim: error: {exc}", file=sys.stderr)
-        return exc.exit_code
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -5,7 +5,12 @@ import json
 import numpy as np
 import pytest
 
-from estimation.emg.cli import main as emg_main
+from render.cli import main as avstim_main
+
+
+def emg_main(argv):
+    """`avstim estimate ARGV...` through the real CLI entry point."""
+    return avstim_main(["estimate", *argv])
 from estimation.emg.data import load_emg_dataset, pc_targets
 from estimation.emg.methods import EMG_METHODS
 from estimation.emg.pipeline import track_from_emg
