@@ -47,29 +47,32 @@ def _jsonable(v):
     return v
 
 
-def save_model(estimator, path: str | os.PathLike, *, meta: dict | None = None) -> Path:
-    """Write a fitted estimator to ``path`` (.npz) atomically."""
+def save_model(estimator, path: str | os.PathLike, *, meta: dict | None = None,
+               fmt: str = MODEL_FORMAT) -> Path:
+    """Write a fitted estimator to ``path`` (.npz) atomically; ``fmt`` names the file family."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {f"state__{k}": np.asarray(v) for k, v in estimator.state().items()}
-    arrays["format"] = np.array(MODEL_FORMAT)
+    arrays["format"] = np.array(fmt)
     arrays["class"] = np.array(type(estimator).__name__)
     arrays["params"] = np.array(json.dumps({k: _jsonable(v) for k, v in estimator.get_params().items()}))
-    arrays["meta"] = np.array(json.dumps(meta or {}))
+    arrays["meta"] = np.array(json.dumps(_jsonable(meta or {})))
     return save_npz(path, arrays, compressed=True)
 
 
-def load_model(path: str | os.PathLike):
-    """Read an estimator written by :func:`save_model`; its ``meta`` dict is set as ``.meta``."""
+def load_model(path: str | os.PathLike, *, fmt: str = MODEL_FORMAT, classes: dict | None = None,
+               what: str = "model file", hint: str = RETRAIN_HINT):
+    """Read an estimator written by :func:`save_model` with format ``fmt``, instantiating one of
+    ``classes`` (name -> class; default: the acoustic estimators); ``.meta`` is set."""
     path = Path(path)
-    data = load_npz(path, what="model file", fix=RETRAIN_HINT)
-    if str(data.get("format", "")) != MODEL_FORMAT:
+    data = load_npz(path, what=what, fix=hint)
+    if str(data.get("format", "")) != fmt:
         raise AvstimError(f"{path}: field 'format' is {str(data.get('format', 'missing'))!r}, "
-                          f"expected {MODEL_FORMAT!r}; {RETRAIN_HINT}")
+                          f"expected {fmt!r}; {hint}")
     cls_name = str(data["class"])
-    classes = _classes()
+    classes = _classes() if classes is None else classes
     if cls_name not in classes:
-        raise AvstimError(f"{path}: field 'class' names unknown estimator {cls_name!r}; {RETRAIN_HINT}")
+        raise AvstimError(f"{path}: field 'class' names unknown estimator {cls_name!r}; {hint}")
     params = json.loads(str(data["params"]))
     params = {k: tuple(v) if isinstance(v, list) else v for k, v in params.items()}
     est = classes[cls_name](**params)

@@ -14,19 +14,15 @@ first 80 % of the sha1-sorted ids; used by ``evaluate-emg`` on the remaining 20 
 from __future__ import annotations
 
 import functools
-import json
-import os
 from pathlib import Path
 
-import numpy as np
-
-from render.atomic import load_npz, save_npz
 from render.errors import AvstimError
+
+from ..models import load_model, save_model
 
 EMG_MODEL_FORMAT = "avstim-emg-estimator/1"
 EMG_MODELS_DIR = Path(__file__).resolve().parent / "models"
-RETRAIN_HINT = ("retrain with 'avstim estimate train' (EMG models: python -c \"from estimation.emg.train import "
-                "train_all_emg; train_all_emg('../shared/data/grid_s1_emg', 'estimation/emg/models')\")")
+RETRAIN_HINT = "retrain with 'avstim estimate train-emg --data ../shared/data/grid_s1_emg'"
 
 
 def _classes() -> dict:
@@ -37,42 +33,15 @@ def _classes() -> dict:
     return {c.__name__: c for c in (FacePCA, AR2, RecurrentNN)}
 
 
-def _jsonable(v):
-    if isinstance(v, (tuple, list)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, np.generic):
-        return v.item()
-    return v
-
-
 def save_emg_model(estimator, path, *, meta: dict | None = None) -> Path:
-    """Write a fitted estimator (or FacePCA) to ``path`` atomically (temp file + os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    arrays = {f"state__{k}": np.asarray(v) for k, v in estimator.state().items()}
-    arrays["format"] = np.array(EMG_MODEL_FORMAT)
-    arrays["class"] = np.array(type(estimator).__name__)
-    arrays["params"] = np.array(json.dumps({k: _jsonable(v) for k, v in estimator.get_params().items()}))
-    arrays["meta"] = np.array(json.dumps(_jsonable(meta or {})))
-    return save_npz(path, arrays, compressed=True)
+    """Write a fitted estimator (or FacePCA) to ``path`` atomically (the format of
+    :func:`estimation.models.save_model`, tagged ``avstim-emg-estimator/1``)."""
+    return save_model(estimator, path, meta=meta, fmt=EMG_MODEL_FORMAT)
 
 
 def load_emg_model(path):
     """Read a file written by :func:`save_emg_model`; ``meta`` is set as ``.meta``."""
-    path = Path(path)
-    data = load_npz(path, what="EMG model file", fix=RETRAIN_HINT)
-    if str(data.get("format", "")) != EMG_MODEL_FORMAT:
-        raise AvstimError(f"{path}: field 'format' is {str(data.get('format', 'missing'))!r}, expected "
-                          f"{EMG_MODEL_FORMAT!r}; {RETRAIN_HINT}")
-    classes = _classes()
-    cls_name = str(data["class"])
-    if cls_name not in classes:
-        raise AvstimError(f"{path}: field 'class' names unknown estimator {cls_name!r}; {RETRAIN_HINT}")
-    params = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(str(data["params"])).items()}
-    est = classes[cls_name](**params)
-    est.set_state({k[len("state__"):]: v for k, v in data.items() if k.startswith("state__")})
-    est.meta = json.loads(str(data["meta"]))
-    return est
+    return load_model(path, fmt=EMG_MODEL_FORMAT, classes=_classes(), what="EMG model file", hint=RETRAIN_HINT)
 
 
 def emg_model_path(method: str, models_dir=None) -> Path:
