@@ -182,11 +182,18 @@ def run_job(job_path, *, scheduler: str | None = None, workers: int | None = Non
         manifest = Manifest(job.out / "manifest.jsonl")
         try:
             if client is not None:
-                return _execute(job, plan, manifest, client, "given client", chunk, progress, on_event, t0)
-            with open_client(scheduler=scheduler, workers=workers, slurm=slurm, slurm_options=slurm_options) as (c, d):
-                return _execute(job, plan, manifest, c, d, chunk, progress, on_event, t0)
+                summary = _execute(job, plan, manifest, client, "given client", chunk, progress, on_event, t0)
+            else:
+                with open_client(scheduler=scheduler, workers=workers, slurm=slurm,
+                                 slurm_options=slurm_options) as (c, d):
+                    summary = _execute(job, plan, manifest, c, d, chunk, progress, on_event, t0)
         finally:
             manifest.close()
+        # every task has finished: temp files still here belong to workers that died mid-write
+        n_tmp = _clean_temp(job.out)
+        if n_tmp:
+            log.info("removed %d temporary file(s) left by lost workers", n_tmp)
+        return summary
 
 
 def _execute(job, plan, manifest, client, desc, chunk, progress, on_event, t0) -> dict:

@@ -99,6 +99,7 @@ def test_killed_worker_job_finishes_identical(reference, tmp_path, cluster_clien
     s = run_job(job, client=cluster_client, on_event=on_event)
     assert killed and s["failed"] == 0 and s["stimuli"] == 8
     assert s["retried"] >= 1
+    assert not list((job.parent / "out").rglob(".tmp-*")), "a dead worker's temp file was left behind"
     farm.assert_same(farm.output_hashes(job.parent / "out"), hashes)
     cluster_client.wait_for_workers(2, timeout=60)
 
