@@ -47,6 +47,15 @@ class BaseEstimator:
             raise AvstimError(f"{type(self).__name__} is not fitted; call fit() first or load a trained "
                               "model with estimation.models (retrain: 'avstim estimate train')")
 
+    def _check_X(self, X) -> np.ndarray:
+        """Fitted check + ``X`` as (T, n_features_in_) float64 for ``predict``."""
+        self._check_fitted()
+        X = np.asarray(X, dtype=np.float64)
+        if X.ndim != 2 or X.shape[1] != self.n_features_in_:
+            raise AvstimError(f"{type(self).__name__}.predict: X has shape {X.shape}; "
+                              f"expected (T, {self.n_features_in_})")
+        return X
+
     def state(self) -> dict:
         """Learned attributes, for saving."""
         self._check_fitted()

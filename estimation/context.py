@@ -142,11 +142,7 @@ class ContextRidge(BaseEstimator):
 
     def predict(self, X: np.ndarray) -> np.ndarray:
         """X (T, F) for one utterance -> (T, K)."""
-        self._check_fitted()
-        X = np.asarray(X, dtype=np.float64)
-        if X.ndim != 2 or X.shape[1] != self.n_features_in_:
-            raise AvstimError(f"{type(self).__name__}.predict: X has shape {X.shape}; "
-                              f"expected (T, {self.n_features_in_})")
+        X = self._check_X(X)
         if X.shape[0] == 0:
             return np.zeros((0, self.coef_.shape[0]))
         return self._design([X])[0] @ self.coef_.T + self.intercept_

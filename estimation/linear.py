@@ -45,8 +45,5 @@ class LinearFaceEstimator(BaseEstimator):
 
     def predict(self, X: np.ndarray) -> np.ndarray:
         """X (T, 11) -> PCs (T, K)."""
-        self._check_fitted()
-        X = np.asarray(X, dtype=np.float64)
-        if X.ndim != 2 or X.shape[1] != self.n_features_in_:
-            raise AvstimError(f"LinearFaceEstimator.predict: X has shape {X.shape}; expected (T, {self.n_features_in_})")
+        X = self._check_X(X)
         return self._cols(X) @ self.coef_.T + self.intercept_

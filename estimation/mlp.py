@@ -202,10 +202,7 @@ class ContextMLP(BaseEstimator):
 
     def predict(self, X: np.ndarray) -> np.ndarray:
         """X (T, F) for one utterance -> (T, K)."""
-        self._check_fitted()
-        X = np.asarray(X, dtype=np.float64)
-        if X.ndim != 2 or X.shape[1] != self.n_features_in_:
-            raise AvstimError(f"ContextMLP.predict: X has shape {X.shape}; expected (T, {self.n_features_in_})")
+        X = self._check_X(X)
         K = self.W2_.shape[-1]
         if X.shape[0] == 0:
             return np.zeros((0, K))

@@ -114,10 +114,7 @@ class PaperNN(BaseEstimator):
 
     def predict(self, X: np.ndarray) -> np.ndarray:
         """X (T, 11) -> PCs (T, K)."""
-        self._check_fitted()
-        X = np.asarray(X, dtype=np.float64)
-        if X.ndim != 2 or X.shape[1] != self.n_features_in_:
-            raise AvstimError(f"PaperNN.predict: X has shape {X.shape}; expected (T, {self.n_features_in_})")
+        X = self._check_X(X)
         Z = (self._cols(X) - self.mean_) / self.scale_
         h = _sigmoid(np.einsum("tf,kfh->tkh", Z, self.W1_) + self.b1_[None])
         out = np.einsum("tkh,kh->tk", h, self.W2_) + self.b2_

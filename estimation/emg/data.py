@@ -21,13 +21,11 @@ import numpy as np
 
 from render.errors import AvstimError
 
-from ..pca import FacePCA
-from ..train import list_ids, split_ids  # noqa: F401  (re-exported: the split rule is shared)
+from ..train import face_targets, fit_pca, list_ids, split_ids  # noqa: F401  (shared split rule and PCA convention)
 from .preprocess import emg_features
 
 log = logging.getLogger(__name__)
 
-N_COMPONENTS = 7
 
 
 @dataclass
@@ -100,13 +98,7 @@ def load_emg_dataset(data_dir, ids=None, *, progress: bool = True, preprocess: d
     return EMGDataset(utts, first[0], first[1], first[2], first[3])
 
 
-def fit_emg_pca(ds: EMGDataset, n_components: int = N_COMPONENTS) -> FacePCA:
-    """FacePCA on the per-utterance-centred markers plus the folder's mean shape."""
-    cm = np.concatenate([u.centred_markers[u.valid] for u in ds.utterances])
-    gmean = np.concatenate([u.markers[u.valid] for u in ds.utterances]).mean(axis=0)
-    return FacePCA(n_components=n_components).fit(cm + gmean)
-
-
-def pc_targets(ds: EMGDataset, pca: FacePCA) -> list[np.ndarray]:
-    """Per utterance (T, K) PCs of the centred markers; NaN rows on invalid frames."""
-    return [pca.transform(u.centred_markers + pca.mean_) for u in ds.utterances]
+# The EMG face PCA and its targets follow the acoustic path's convention exactly
+# (per-utterance-centred markers + the folder's mean shape): the same functions serve.
+fit_emg_pca = fit_pca
+pc_targets = face_targets
