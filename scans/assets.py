@@ -19,10 +19,10 @@ import shutil
 import subprocess
 import sys
 import tarfile
-import tempfile
 import zipfile
 from pathlib import Path
 
+from render.atomic import write_bytes
 from render.errors import AvstimError
 
 log = logging.getLogger(__name__)
@@ -59,31 +59,21 @@ def _pip_download(requirement: str, dest: Path, *, no_binary: bool = False) -> P
 
 
 def _extract(archive: Path, members: dict[str, Path]) -> None:
-    """Extract archive members (suffix match) to the given paths, atomically."""
-    if archive.suffix == ".whl" or archive.suffix == ".zip":
+    """Extract archive members (wheel/zip or tar; matched by name suffix) to the given paths, atomically."""
+    if archive.suffix in (".whl", ".zip"):
         with zipfile.ZipFile(archive) as z:
-            names = z.namelist()
-            for suffix, out in members.items():
-                hits = [n for n in names if n.endswith(suffix)]
-                if not hits:
-                    raise AvstimError(f"{archive}: has no member '{suffix}'; delete the file so it is fetched again")
-                _write_atomic(out, z.read(hits[0]))
+            _copy_members(archive, z.namelist(), z.read, members)
     else:
         with tarfile.open(archive) as t:
-            names = t.getnames()
-            for suffix, out in members.items():
-                hits = [n for n in names if n.endswith(suffix)]
-                if not hits:
-                    raise AvstimError(f"{archive}: has no member '{suffix}'; delete the file so it is fetched again")
-                _write_atomic(out, t.extractfile(hits[0]).read())
+            _copy_members(archive, t.getnames(), lambda n: t.extractfile(n).read(), members)
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=path.parent)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
+def _copy_members(archive: Path, names: list[str], read, members: dict[str, Path]) -> None:
+    for suffix, out in members.items():
+        hits = [n for n in names if n.endswith(suffix)]
+        if not hits:
+            raise AvstimError(f"{archive}: has no member '{suffix}'; delete the file so it is fetched again")
+        write_bytes(out, read(hits[0]))
 
 
 def makehuman_assets() -> Path:
