@@ -245,8 +245,8 @@ def _execute(job, plan, manifest, client, desc, chunk, progress, on_event, t0) -
     common = {"face_path": str(plan.face_path), "face_sha256": plan.face_sha256, "scene": plan.spec,
               "fps": job.fps, "threads": 1}
     futures = {}
-    t_submit = time.perf_counter()
-    t_frames_done = t_submit
+    t_submit, wall_submit = time.perf_counter(), time.time()
+    t_frames_done, wall_frames_done = t_submit, wall_submit
     ac = as_completed()
     order = {uid: k for k, uid in enumerate(plan.units)}
     submit_kw = {"pure": False, "retries": 1}
@@ -271,6 +271,7 @@ def _execute(job, plan, manifest, client, desc, chunk, progress, on_event, t0) -
     rendered = 0
     loads = 0
     timings = []
+    mux_timings = []
 
     def stim_inputs(s, meta):
         u = plan.units[s.unit]
@@ -330,10 +331,10 @@ def _execute(job, plan, manifest, client, desc, chunk, progress, on_event, t0) -
             variants[name].add(res["variant"])
             rendered += len(res["frames"])
             loads += res["loads"]
-            timings.append({k: res[k] for k in ("pid", "t_load", "t_render", "t_write", "t_task")}
+            timings.append({k: res[k] for k in ("pid", "t_load", "t_render", "t_write", "t_task", "wall")}
                            | {"n": len(res["frames"])})
             bar_f.update(len(res["frames"]))
-            t_frames_done = time.perf_counter()
+            t_frames_done, wall_frames_done = time.perf_counter(), time.time()
             event("frames", res)
             remaining[name] -= len(extra)
             if remaining[name] == 0 and name not in failed_units:
@@ -345,6 +346,7 @@ def _execute(job, plan, manifest, client, desc, chunk, progress, on_event, t0) -
                    "frame_count": res["frames"]}
             manifest.add(rec)
             done_stims[name] = rec
+            mux_timings.append({k: res[k] for k in ("pid", "t_task", "wall")} | {"id": name})
             bar_s.update(1)
             event("stimulus", res | {"unit": s.unit})
     bar_f.close()
@@ -363,8 +365,8 @@ def _execute(job, plan, manifest, client, desc, chunk, progress, on_event, t0) -
     summary = {"stimuli": len(done_stims), "rendered_frames": rendered, "skipped_frames": skipped,
                "retried": retried, "failed": failed, "seconds": round(time.perf_counter() - t0, 3),
                "renderer_loads": loads, "cluster": desc, "dashboard": dashboard(client),
-               "failed_stimuli": sorted(failed_stims), "chunks": timings,
-               "frames_seconds": round(t_frames_done - t_submit, 3)}
+               "failed_stimuli": sorted(failed_stims), "chunks": timings, "muxes": mux_timings,
+               "frames_seconds": round(t_frames_done - t_submit, 3), "frames_wall": (wall_submit, wall_frames_done)}
     return summary
 
 

@@ -78,7 +78,7 @@ def render_chunk(task: dict) -> dict:
     from render.frames import frame_seed
     from render.output import write_exr
 
-    t0 = time.perf_counter()
+    t0, wall0 = time.perf_counter(), time.time()
     loads_before = LOADS["count"]
     renderer, info = _renderer(task["face_path"], task["face_sha256"], task["scene"], int(task["threads"]))
     t_load = time.perf_counter() - t0
@@ -100,7 +100,7 @@ def render_chunk(task: dict) -> dict:
         t_render += b - a
     return {"unit": task["unit"], "frames": frames, "pid": os.getpid(), "loads": LOADS["count"] - loads_before,
             "variant": info.variant, "threads": info.threads, "t_load": t_load, "t_render": t_render,
-            "t_write": t_write, "t_task": time.perf_counter() - t0}
+            "t_write": t_write, "t_task": time.perf_counter() - t0, "wall": (wall0, time.time())}
 
 
 def read_exr(path: Path) -> np.ndarray:
@@ -129,7 +129,7 @@ def mux_stimulus(task: dict) -> dict:
     from render.output import to_display
     from render.video import StimulusWriter, verify
 
-    t0 = time.perf_counter()
+    t0, wall0 = time.perf_counter(), time.time()
     video = Path(task["video"])
     video.parent.mkdir(parents=True, exist_ok=True)
     audio = np.asarray(task["audio"], dtype=np.float64)
@@ -162,7 +162,7 @@ def mux_stimulus(task: dict) -> dict:
                     "fps": float(task["fps"]), "frame_count": int(facts["frames"])})
     side_sha = _atomic_json(Path(task["sidecar"]), sidecar)
     return {"id": task["id"], "sha256": sha, "sidecar_sha256": side_sha, "frames": int(facts["frames"]),
-            "pid": os.getpid(), "t_task": time.perf_counter() - t0}
+            "pid": os.getpid(), "t_task": time.perf_counter() - t0, "wall": (wall0, time.time())}
 
 
 class ThreadsPlugin(WorkerPlugin):
