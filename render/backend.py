@@ -137,10 +137,10 @@ def init(kind: str = "rgb", *, threads: int | None = None) -> BackendInfo:
             info.llvm_source = "env"
         import drjit as dr
 
-        # Fix the thread count before the LLVM backend starts its pool: Mitsuba's sample
-        # assignment depends on it (1 vs 2 threads give different noise for the same seed),
-        # and shrinking a running pool is lazy, so a scene loaded right after a late
-        # set_thread_count() could still see the old count.
+        # Fix the thread count before the LLVM backend starts its pool: shrinking a running
+        # pool is lazy, so work right after a late set_thread_count() could still see the
+        # old count.  (The different noise patterns once blamed on the thread count came
+        # from the scene's emitter order: see scenes.presets.load_scene.)
         n = threads if threads is not None else os.environ.get("AVSTIM_THREADS")
         if n is not None:
             dr.set_thread_count(int(n))

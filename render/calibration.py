@@ -29,6 +29,7 @@ import numpy as np
 
 from render import backend
 from render.errors import AvstimError
+from scenes import presets
 
 log = logging.getLogger(__name__)
 
@@ -149,7 +150,7 @@ def run(variant: str = "spectral", *, illuminant: str = "D65", spp: int = 64, se
     mi = backend.mitsuba(variant)
     try:
         d, regions = _scene(variant, illuminant, spp, mi, chart)
-        img = np.array(mi.render(mi.load_dict(d), seed=int(seed)), dtype=np.float64)
+        img = np.array(mi.render(presets.load_scene(d, mi=mi), seed=int(seed)), dtype=np.float64)
     finally:
         backend.init("rgb")  # leave the process in the default variant
     means = []

@@ -125,7 +125,7 @@ class FaceRenderer:
             self._parts.append((f"face_{part}", vidx))
         d = presets.mitsuba_dict(scene, shapes, mi=mi)
         d["integrator"] = mats.integrator_for(skin_mode, scene["max_depth"])
-        self.scene = mi.load_dict(d)
+        self.scene = presets.load_scene(d, mi=mi)
         self.params = mi.traverse(self.scene)
         self._keys = [f"{name}.vertex_positions" for name, _ in self._parts]
         self.spp = int(scene["spp"])

@@ -149,6 +149,23 @@ def reference_white(spec: dict, point=(0.0, -38.0, 0.0), normal=None, n=48) -> n
     return total
 
 
+def load_scene(d: dict, *, mi):
+    """``mi.load_dict(d)`` with a reproducible object order.
+
+    Mitsuba's loader instantiates the children given as dicts in parallel, so the order of
+    the scene's shapes, and with it of its area emitters, changes from process to process
+    (seen: the key and the right light swapped in ~1 of 10 fresh processes).  The emitter
+    order decides which light a light-sample picks, so the same seed then gives another
+    noise pattern.  Children given as already-built objects keep their order; so every
+    top-level child dict is built here, one by one in key order, before the scene."""
+    built = {"type": d["type"]}
+    for key, value in d.items():
+        if key == "type":
+            continue
+        built[key] = mi.load_dict(value, parallel=False) if isinstance(value, dict) else value
+    return mi.load_dict(built, parallel=False)
+
+
 def mitsuba_dict(spec: dict, shapes: dict, *, mi) -> dict:
     """``mi.load_dict`` input: camera, lights, backdrop + the given shapes (name -> object/dict)."""
     T = mi.ScalarTransform4f

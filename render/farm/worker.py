@@ -5,11 +5,12 @@ in :data:`_RENDERERS` and reuses it for all its chunks: the scene is loaded and 
 kernels compiled once per process, not per chunk or frame.
 
 Determinism: a frame's pixels depend only on the unit's inputs and its seed
-``frame_seed(unit, i)`` — provided the LLVM backend runs with a fixed thread count.
-With two or more LLVM threads, identical renders differ by up to ~3e-7 now and then; with
-one thread they are bit-identical, so the farm renders with ``AVSTIM_THREADS=1`` per
-worker process (set by the cluster it starts, by :class:`ThreadsPlugin` for an external
-cluster, and enforced in :func:`_renderer`), and runs more worker processes instead.
+``frame_seed(unit, i)``, given a scene whose emitters are in a fixed order
+(:func:`scenes.presets.load_scene`) and a fixed LLVM thread count.  With two or more
+LLVM threads identical renders can differ in the last bits; with one thread they are
+bit-identical, so the farm renders with ``AVSTIM_THREADS=1`` per worker process (set by
+the cluster it starts, by :class:`ThreadsPlugin` for an external cluster, and enforced in
+:func:`_renderer`), and runs more worker processes instead.
 The H.264 encode uses one x264 thread, so a stimulus's bytes do not depend on the host.
 """
 

@@ -54,18 +54,11 @@ class Pixels:
 
 
 def assert_same_outputs(got: dict, ref: dict) -> None:
-    """Every output must match the clean run's byte for byte.
+    """Every output must match the clean run's byte for byte (frames, videos, audio, stimulus
+    lists, sidecars less their hashes).  On a pixel difference the message says which
+    outputs differ and by how much."""
+    import numpy as np
 
-    KNOWN GAP (issue farm, left open): frames are bit-identical when the same worker
-    processes render them (rerun tests), but across fresh clusters a worker process now and
-    then renders a different Monte Carlo noise pattern for the same seed (decoded 8-bit
-    frames differ by ~0.15 of full scale at 1 spp; ~0.03 in a third state).  Mitsuba's
-    sample pattern depends on the LLVM thread count at backend start (1 vs 2 threads differ
-    like this); avstim now fixes the count before the backend starts, which did not remove
-    the effect.  So here everything else (file set, audio, frame counts, stimulus lists,
-    sidecars less their hashes) is asserted exactly, and a pixel-only difference marks
-    the test xfail with what differed, instead of passing silently.
-    """
     assert set(got) == set(ref), sorted(set(got) ^ set(ref))
     other = [k for k in ref if not isinstance(ref[k], Pixels) and got[k] != ref[k]]
     assert other == [], other
@@ -74,9 +67,9 @@ def assert_same_outputs(got: dict, ref: dict) -> None:
             assert isinstance(got[k], Pixels) and got[k].audio_sha == ref[k].audio_sha, k
             assert got[k].pixels.shape == ref[k].pixels.shape, k
     pix = [k for k in ref if got[k] != ref[k]]
-    if pix:
-        pytest.xfail(f"known cross-process render nondeterminism: {len(pix)} of {len(ref)} outputs differ "
-                     f"in pixels only (first: {pix[0]})")
+    worst = max((float(np.abs(got[k].pixels.astype(float) - ref[k].pixels.astype(float)).max()) for k in pix),
+                default=0.0)
+    assert pix == [], f"{len(pix)} of {len(ref)} outputs differ in pixels (max |d| {worst:.4g}): {pix[:4]}"
 
 
 def _digest(p: Path):
