@@ -162,6 +162,7 @@ class DisplayProfile:
     _lut_inv: object = None
     _L_max: np.ndarray | None = None  # per gun white luminance for gamma/lut
     _L_min: np.ndarray | None = None  # per gun black luminance for lut
+    _thresholds: dict = field(default_factory=dict, repr=False)  # bits -> (3, 2**bits - 1)
 
     @property
     def transfer(self) -> str:
@@ -214,6 +215,71 @@ class DisplayProfile:
         v = np.asarray(v, dtype=np.float64)
         np.nan_to_num(v, copy=False, nan=0.0)
         return np.clip(v, 0.0, 1.0, out=v), clipped
+
+
+    def thresholds(self, bits: int) -> np.ndarray:
+        """(3, 2**bits - 1) per-gun decision levels: the smallest white-relative linear value
+        whose code ``rint(encode(x) * top)`` is at least c + 1, for c = 0 .. top - 1.
+
+        Found once per bit depth by bisection on :meth:`encode` itself (to adjacent floats),
+        so :meth:`codes` (a ``searchsorted`` in these levels) gives exactly the codes of the
+        colour-science transfer function, at a fraction of its cost per frame."""
+        if bits not in self._thresholds:
+            top = (1 << bits) - 1
+            want = np.arange(1, top + 1, dtype=np.float64)[:, None]
+            lo, hi = np.zeros((top, 3)), np.ones((top, 3))
+            for _ in range(200):
+                mid = lo + (hi - lo) * 0.5
+                active = (mid > lo) & (mid < hi)
+                if not active.any():
+                    break
+                v, _ = self.encode(mid[None])
+                up = np.rint(v[0] * top) >= want
+                hi = np.where(active & up, mid, hi)
+                lo = np.where(active & ~up, mid, lo)
+            self._thresholds[bits] = np.ascontiguousarray(hi.T)
+        return self._thresholds[bits]
+
+    _GRID = 1 << 16  # cells of the code lookup over [0, 1]
+
+    def _lookup(self, bits: int):
+        """Per gun, for each of ``_GRID`` equal cells of [0, 1]: the code at the cell's start,
+        the first decision level above it, and whether the cell holds more than one level
+        (such dense cells, e.g. near black on a pure power law, take the exact search)."""
+        key = ("grid", bits)
+        if key not in self._thresholds:
+            thr, n = self.thresholds(bits), self._GRID
+            start = np.arange(n, dtype=np.float64) / n
+            stop = np.arange(1, n + 1, dtype=np.float64) / n
+            base = np.stack([np.searchsorted(thr[g], start, side="right") for g in range(3)])
+            inside = np.stack([np.searchsorted(thr[g], stop, side="left") for g in range(3)]) - base
+            padded = np.concatenate([thr, np.full((3, 1), np.inf)], axis=1)
+            nxt = np.take_along_axis(padded, base, axis=1)
+            self._thresholds[key] = (base.astype(np.int32), nxt, inside > 1)
+        return self._thresholds[key]
+
+    def codes(self, x: np.ndarray, bits: int) -> tuple[np.ndarray, float]:
+        """(H, W, 3) white-relative linear RGB -> (integer code values, clipped fraction);
+        exactly ``rint(encode(x)[0] * (2**bits - 1))`` (NaN -> 0), found in the decision
+        levels of :meth:`thresholds` (a table lookup, plus a binary search in dense cells)."""
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim < 1 or x.shape[-1] != 3:
+            raise AvstimError(f"display encoding: frame has shape {x.shape}; expected (..., 3)")
+        clipped = float(np.mean((x[..., 0] > 1.0) | (x[..., 1] > 1.0) | (x[..., 2] > 1.0)))
+        thr = self.thresholds(bits)
+        base, nxt, dense = self._lookup(bits)
+        n = self._GRID
+        flat = np.clip(np.nan_to_num(x.reshape(-1, 3), nan=0.0), 0.0, 1.0)
+        out = np.empty(flat.shape, dtype=np.uint8 if bits <= 8 else np.uint16)
+        for g in range(3):
+            v = np.ascontiguousarray(flat[:, g])
+            idx = np.minimum((v * n).astype(np.int32), n - 1)
+            c = base[g][idx] + (v >= nxt[g][idx])
+            slow = np.flatnonzero(dense[g][idx])
+            if slow.size:
+                c[slow] = np.searchsorted(thr[g], v[slow], side="right")
+            out[:, g] = c
+        return out.reshape(x.shape), clipped
 
 
 def _parse_kv(text: str, where: str) -> dict:
@@ -271,11 +337,28 @@ def _irregular(V, L, path):
     return colour.LUT3x1D(table, name=path.name, domain=np.array([[V[0]] * 3, [V[-1]] * 3]))
 
 
+_NAMED_PROFILES: dict = {}
+
+
 def display_profile(spec) -> DisplayProfile:
     """Parse a display profile: a :class:`DisplayProfile`, a name with ``:KEY=VALUE,...``
-    options, ``lut:PATH``, a dict, or a ``.json`` file (see the module docstring)."""
+    options, ``lut:PATH``, a dict, or a ``.json`` file (see the module docstring).
+
+    Profiles given as a plain name string (``"srgb"``, ``"bt1886:L_W=120"``) are made once
+    per process and shared, so their decision levels (:meth:`DisplayProfile.thresholds`)
+    are not recomputed per frame; file-backed profiles (LUT, JSON) are read each time."""
     if isinstance(spec, DisplayProfile):
         return spec
+    if isinstance(spec, str) and not spec.lower().startswith("lut") and not spec.lower().endswith(".json"):
+        if spec not in _NAMED_PROFILES:
+            if len(_NAMED_PROFILES) > 32:
+                _NAMED_PROFILES.clear()
+            _NAMED_PROFILES[spec] = _parse_profile(spec)
+        return _NAMED_PROFILES[spec]
+    return _parse_profile(spec)
+
+
+def _parse_profile(spec) -> DisplayProfile:
     where = repr(spec)
     if isinstance(spec, (str, os.PathLike)) and str(spec).lower().endswith(".json"):
         p = Path(spec)
@@ -363,8 +446,4 @@ def to_display(rgb: np.ndarray, *, white: float, display="srgb", bits: int = 8):
     if not (np.isfinite(white) and white > 0):
         raise AvstimError(f"reference white {white!r} must be a positive number")
     prof = display_profile(display)
-    v, clipped = prof.encode(np.asarray(rgb, dtype=np.float64) * (1.0 / float(white)))  # a new array
-    top = (1 << bits) - 1
-    dtype = np.uint8 if bits <= 8 else np.uint16
-    v *= top
-    return np.rint(v, out=v).astype(dtype), clipped
+    return prof.codes(np.asarray(rgb, dtype=np.float64) * (1.0 / float(white)), bits)

@@ -21,7 +21,7 @@ from render import backend
 from render.atomic import sha256_file
 from render.errors import AvstimError
 from render.frames import FaceRenderer, frame_seed
-from render.output import publish, to_display, write_exr
+from render.output import display_profile, publish, to_display, write_exr
 from render.video import PRESETS as VIDEO_PRESETS
 from render.video import StimulusWriter
 from scans.facemodel import FaceModel, grid_to_model
@@ -243,9 +243,10 @@ def display_frames_from_exr(sidecar: dict, out_dir: Path):
 
     out_dir = Path(out_dir)
     names = sorted(k for k in sidecar.get("outputs", {}) if k.endswith(".exr"))
+    profile = display_profile(sidecar["display_spec"])
     for name in names:
         rgb, _ = read_exr(out_dir / name)
-        yield to_display(rgb, white=sidecar["reference_white"], display=sidecar["display_spec"],
+        yield to_display(rgb, white=sidecar["reference_white"], display=profile,
                          bits=int(sidecar.get("bits", 8)))[0]
 
 

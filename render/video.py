@@ -113,7 +113,7 @@ class StimulusWriter:
     """
 
     def __init__(self, path: Path, *, width: int, height: int, fps: float, audio: np.ndarray,
-                 sample_rate: int, preset: str = "playback", display="srgb", bits: int = 8):
+                 sample_rate: int, preset: str = "playback", display="srgb", bits: int = 8, threads: int = 1):
         import av
 
         if preset not in PRESETS:
@@ -145,6 +145,10 @@ class StimulusWriter:
         for k, v in self.p.extra.items():
             setattr(cc, k, v)
         vs.options = dict(self.p.vopts)
+        # one encoder thread by default: libx264's output depends on its thread count, so the
+        # bytes of a stimulus then do not depend on the host's cores (and the encode does not
+        # run on in the background while the next frame renders)
+        cc.thread_count = int(threads)
         self.vs = vs
         self.as_ = self.out.add_stream(self.p.acodec, rate=int(sample_rate))
         self.as_.layout = "mono"

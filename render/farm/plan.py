@@ -13,6 +13,7 @@ import hashlib
 import json
 import logging
 import math
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,6 +54,7 @@ class Unit:
     weights: np.ndarray  # (T, K)
     poses: np.ndarray  # (T, 6)
     inputs_sha256: str = ""
+    motion_source: str = ""  # where the face motion came from (the track's ``source``)
 
     @property
     def n_frames(self) -> int:
@@ -144,6 +146,19 @@ def _measured_track(st: Stimulus, fps: float):
     return track
 
 
+def _excerpt_track(track, path, st: Stimulus, fps: float, n: int, fix: str):
+    """Frames [start_s * fps, + n) of a recorded or EMG-estimated ``track``."""
+    from estimation.track import FaceTrack
+
+    f = int(round(st.start_s * fps))
+    if track.n_frames < f + n:
+        raise AvstimError(f"{path}: the track has {track.n_frames} frames but [[stimulus]] '{st.id}' needs "
+                          f"frames {f}..{f + n - 1}; {fix}")
+    return FaceTrack(fps=track.fps, face_pcs=track.face_pcs[f:f + n], head_pose=track.head_pose[f:f + n],
+                     pca_mean=track.pca_mean, pca_basis=track.pca_basis, marker_names=track.marker_names,
+                     source=track.source)
+
+
 def _interp_nan(a: np.ndarray) -> np.ndarray:
     a = np.array(a, dtype=np.float64)
     t = np.arange(len(a))
@@ -166,24 +181,12 @@ def _utterance(st: Stimulus, fps: float, methods: dict) -> _Utterance:
         u.track = estimate_track(audio, sr, fps=fps, n_frames=n, source=str(st.audio), **methods)
         u.f0_head = u.track.head_pose
     elif st.motion == "measured":
-        track = _measured_track(st, fps)
-        f = int(round(st.start_s * fps))
-        if track.n_frames < f + n:
-            raise AvstimError(f"{st.track}: the track has {track.n_frames} frames but [[stimulus]] '{st.id}' needs "
-                              f"frames {f}..{f + n - 1}; use the track of the same recording")
-        from estimation.track import FaceTrack
+        u.track = _excerpt_track(_measured_track(st, fps), st.track, st, fps, n, "use the track of the same recording")
+    else:  # emg: face PCs estimated from the EMG by the shipped EMG models; no head pose
+        from estimation.emg.pipeline import track_from_emg
 
-        u.track = FaceTrack(fps=track.fps, face_pcs=track.face_pcs[f:f + n], head_pose=track.head_pose[f:f + n],
-                            pca_mean=track.pca_mean, pca_basis=track.pca_basis, marker_names=track.marker_names,
-                            source=track.source)
-    else:  # emg
-        try:
-            from estimation.emg.pipeline import estimate_track_from_emg  # type: ignore[import-not-found]
-        except ImportError:
-            raise AvstimError(f"[[stimulus]] '{st.id}': motion = \"emg\" needs estimation.emg.pipeline."
-                              "estimate_track_from_emg, which this installation lacks; use motion = \"audio\" "
-                              "or \"measured\"") from None
-        u.track = estimate_track_from_emg(st.emg, fps=fps, n_frames=n)
+        u.track = _excerpt_track(track_from_emg(st.emg, fps=fps), st.emg, st, fps, n,
+                                 "use the EMG recording of the same utterance")
     if st.alignment is not None:
         u.words = cond.shift_words(cond.load_words(st.alignment), -st.start_s, len(audio) / sr)
     return u
@@ -213,6 +216,19 @@ def _align_point(u: _Utterance, how: str) -> float:
         raise AvstimError(f"[[stimulus]] '{u.st.id}': audio_align = \"{how}\" but its alignment has only "
                           f"{len(words)} words in the excerpt; use a smaller N or \"onset\"")
     return words[k - 1][1]
+
+
+def _motion_desc(job: Job, u: _Utterance, methods: dict) -> str:
+    """Where a unit's face motion comes from, with job-relative paths (sidecars must not
+    depend on where the job folder lies)."""
+    st = u.st
+    if st.motion == "audio":
+        return (f"audio {st.audio_ref}: face={methods['face_method'] or 'default'}, "
+                f"head={methods['head_method'] or 'default'}")
+    if st.motion == "measured":
+        return f"measured track {os.path.relpath(st.track, job.root)}"
+    m = re.search(r"emg=([\w.-]+)", str(u.track.source or ""))
+    return f"EMG {os.path.relpath(st.emg, job.root)}: emg={m.group(1) if m else '?'}"
 
 
 def build(job: Job, *, face=None) -> Plan:
@@ -249,7 +265,7 @@ def build(job: Job, *, face=None) -> Plan:
             else:
                 poses = cond.head_motion(c.head, _own_head(u, job.fps))
             unit = Unit(id=uid, stimulus=c.stimulus, head=c.head, weights=np.asarray(weights[c.stimulus]),
-                        poses=poses)
+                        poses=poses, motion_source=_motion_desc(job, u, methods))
             unit.inputs_sha256 = sha256_bytes(common, uid, unit.weights, unit.poses)
             units[uid] = unit
         stims.append(_stimulus_audio(job, c, u, utts, uid))

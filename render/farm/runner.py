@@ -376,7 +376,7 @@ def _sidecar_meta(job, plan, s, variants) -> dict:
             "words": _words(s.words), "video_words": _words(s.video_words),
             "scene": plan.spec, "face_sha256": plan.face_sha256, "resolution": [plan.spec["width"], plan.spec["height"]],
             "spp": plan.spec["spp"], "video_preset": job.video_preset, "display": job.display, "variant": variants,
-            "threads": 1, "frames_dir": f"frames/{s.unit}",
+            "threads": 1, "frames_dir": f"frames/{s.unit}", "motion": plan.units[s.unit].motion_source,
             "seeds": {"rule": "render.frames.frame_seed(unit, frame)", "unit": s.unit}}
 
 

@@ -127,7 +127,7 @@ def mux_stimulus(task: dict) -> dict:
     task: id, frames [(path, sha256)], audio (n,), sample_rate, fps, width, height, preset,
     display, white, video (mp4 path), sidecar (path), meta (dict for the sidecar).
     """
-    from render.output import to_display
+    from render.output import display_profile, to_display
     from render.video import StimulusWriter, verify
 
     t0, wall0 = time.perf_counter(), time.time()
@@ -136,15 +136,15 @@ def mux_stimulus(task: dict) -> dict:
     audio = np.asarray(task["audio"], dtype=np.float64)
     writer = StimulusWriter(video, width=int(task["width"]), height=int(task["height"]), fps=float(task["fps"]),
                             audio=audio, sample_rate=int(task["sample_rate"]), preset=task["preset"],
-                            display=task["display"])
-    writer.vs.codec_context.thread_count = 1  # x264 output depends on its thread count
+                            display=task["display"], threads=1)  # x264 output depends on its thread count
     clipped = 0.0
+    profile = display_profile(task["display"])  # once: it caches its decision levels
     try:
         for path, sha in task["frames"]:
             if _sha256(Path(path)) != sha:
                 raise AvstimError(f"{path}: frame changed on disk while the stimulus {task['id']} was muxed; "
                                   "run the job again to re-render it")
-            rgb8, clip = to_display(read_exr(Path(path)), white=float(task["white"]), display=task["display"])
+            rgb8, clip = to_display(read_exr(Path(path)), white=float(task["white"]), display=profile)
             clipped = max(clipped, clip)
             writer.add_frame(rgb8)
         writer.finish()

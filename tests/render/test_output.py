@@ -63,6 +63,25 @@ def test_profile_round_trip(spec, lut_file):
     assert np.abs(got - want).max() <= tol
 
 
+@pytest.mark.parametrize("bits", [8, 10, 16])
+@pytest.mark.parametrize("spec", PROFILES + ["LUT"])
+def test_fast_codes_equal_the_transfer_function_rounded(spec, bits, lut_file):
+    """``codes`` (decision levels + table lookup) gives exactly rint(encode(x) * top), also
+    right at, just below and just above every decision level, and for NaN / inf / < 0."""
+    prof = display_profile(f"lut:{lut_file}" if spec == "LUT" else spec)
+    rng = np.random.default_rng(bits)
+    thr = prof.thresholds(bits)
+    t = thr[:, :: max(1, thr.shape[1] // 300)].T
+    x = np.concatenate([rng.random((3000, 3)) * 1.2, rng.random((2000, 3)) ** 8, t, np.nextafter(t, 0),
+                        np.nextafter(t, 2), [[np.nan, -1.0, np.inf], [0.0, 1.0, -np.inf]]])[None]
+    top = (1 << bits) - 1
+    want = np.rint(prof.encode(x)[0] * top)
+    got, clipped = prof.codes(x, bits)
+    assert got.dtype == (np.uint8 if bits == 8 else np.uint16)
+    assert np.array_equal(got, want)
+    assert clipped == pytest.approx(np.mean((np.nan_to_num(x, nan=0.0) > 1).any(-1)))
+
+
 def test_reference_white_reaches_display_white():
     for spec in PROFILES:
         prof = display_profile(spec)
