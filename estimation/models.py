@@ -81,6 +81,13 @@ def load_model(path: str | os.PathLike, *, fmt: str = MODEL_FORMAT, classes: dic
     return est
 
 
+def pca_rest(pca):
+    """(M, 3) the lips-closed rest shape stored with a face PCA (``meta['rest_markers']``,
+    :func:`estimation.train.rest_shape`), or None for models trained without one."""
+    rest = getattr(pca, "meta", {}).get("rest_markers")
+    return None if rest is None else np.asarray(rest, dtype=np.float64)
+
+
 def face_model_path(method: str, models_dir=None) -> Path:
     return Path(models_dir or MODELS_DIR) / f"face_{method}.npz"
 

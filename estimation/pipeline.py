@@ -21,7 +21,7 @@ from .f0 import extract_f0
 from .face import FACE_INPUTS, face_inputs
 from .features import acoustic_features
 from .head import head_features
-from .models import load_face_model, load_head_model, load_pca
+from .models import load_face_model, load_head_model, load_pca, pca_rest
 from .spectral import DEFAULT_MEL, log_mel_features
 from .track import FaceTrack
 
@@ -99,4 +99,5 @@ def estimate_track(audio: np.ndarray, sample_rate: float, *, fps: float = 25.0, 
         raise AvstimError("estimate_track: the models produced NaN/inf; retrain them with 'avstim estimate train'")
     return FaceTrack(fps=float(fps), face_pcs=pcs, head_pose=pose, pca_mean=pca.mean_, pca_basis=pca.components_,
                      marker_names=tuple(meta.get("marker_names", [f"m{i}" for i in range(pca.mean_.shape[0])])),
-                     source=f"{src}; face={face_method}; head={head_method}")
+                     source=f"{src}; face={face_method}; head={head_method}",
+                     rest=pca_rest(pca))

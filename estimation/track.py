@@ -47,6 +47,10 @@ class FaceTrack:
     marker_names : (M,) str
     source : str
         Free-text provenance (method names, input file).
+    rest : (M, 3) float or None
+        The speaker's lips-closed posture in the PCA's frame (from the models' training
+        data, :func:`estimation.train.rest_shape`); retargeting measures marker offsets
+        from it.  None: offsets are taken from ``pca_mean``.
     """
 
     fps: float
@@ -57,6 +61,7 @@ class FaceTrack:
     marker_names: tuple[str, ...]
     source: str = ""
     meta: dict = field(default_factory=dict)
+    rest: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.face_pcs = np.asarray(self.face_pcs, dtype=np.float64)
@@ -64,6 +69,8 @@ class FaceTrack:
         self.pca_mean = np.asarray(self.pca_mean, dtype=np.float64)
         self.pca_basis = np.asarray(self.pca_basis, dtype=np.float64)
         self.marker_names = tuple(str(n) for n in self.marker_names)
+        if self.rest is not None:
+            self.rest = np.asarray(self.rest, dtype=np.float64)
         self.validate()
 
     @property
@@ -90,7 +97,9 @@ class FaceTrack:
             raise AvstimError(f"{where}: field 'pca_basis' has shape {self.pca_basis.shape}; expected ({K}, {M}, 3)")
         if len(self.marker_names) != M:
             raise AvstimError(f"{where}: field 'marker_names' has {len(self.marker_names)} names; expected {M}")
-        for name in ("face_pcs", "head_pose", "pca_mean", "pca_basis"):
+        if self.rest is not None and self.rest.shape != (M, 3):
+            raise AvstimError(f"{where}: field 'rest' has shape {self.rest.shape}; expected ({M}, 3) like pca_mean")
+        for name in ("face_pcs", "head_pose", "pca_mean", "pca_basis") + (("rest",) if self.rest is not None else ()):
             a = getattr(self, name)
             bad = ~np.isfinite(a)
             if bad.any():
@@ -98,6 +107,11 @@ class FaceTrack:
                 raise AvstimError(
                     f"{where}: field '{name}' holds NaN/inf (first bad row {rows[0]}, {len(rows)} rows); "
                     "interpolate or drop those frames before rendering")
+
+    @property
+    def reference(self) -> np.ndarray:
+        """(M, 3) the shape retargeting measures offsets from: ``rest``, else ``pca_mean``."""
+        return self.rest if self.rest is not None else self.pca_mean
 
     def markers(self) -> np.ndarray:
         """Marker positions (T, M, 3) mm reconstructed from the components."""
@@ -108,7 +122,8 @@ class FaceTrack:
         return save_npz(path, {
             "format": np.array(TRACK_FORMAT), "fps": np.float64(self.fps), "face_pcs": self.face_pcs,
             "head_pose": self.head_pose, "head_pose_names": np.array(HEAD_POSE_NAMES), "pca_mean": self.pca_mean,
-            "pca_basis": self.pca_basis, "marker_names": np.array(self.marker_names), "source": np.array(self.source)})
+            "pca_basis": self.pca_basis, "marker_names": np.array(self.marker_names), "source": np.array(self.source)}
+            | ({"rest": self.rest} if self.rest is not None else {}))
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "FaceTrack":
@@ -128,6 +143,7 @@ class FaceTrack:
                 pca_basis=data["pca_basis"],
                 marker_names=tuple(data["marker_names"].tolist()),
                 source=str(data.get("source", "")),
+                rest=data.get("rest"),
             )
         except AvstimError as exc:
             raise AvstimError(str(exc).replace("face track:", f"{path}:", 1)) from None

@@ -214,6 +214,38 @@ def fit_pca(ds: Dataset, n_components: int = N_COMPONENTS) -> FacePCA:
     return FacePCA(n_components=n_components).fit(cm + gmean)
 
 
+LIP_MARKERS = ("ul_mid", "ll_mid")  # upper / lower lip, midline (GRID / OPTOTRAK layout)
+REST_QUANTILE = 0.05
+
+
+def rest_shape(markers, valid, marker_names, mean, *, lips=LIP_MARKERS, quantile: float = REST_QUANTILE):
+    """The speaker's lips-closed posture (M, 3) in the PCA's frame, or None.
+
+    markers : list of (T, M, 3) per utterance; valid : list of (T,) bool; mean : (M, 3) the
+    PCA mean.  Each utterance is centred as for the PCA (its own mean removed, ``mean``
+    added); the frames whose lip aperture (distance of the two ``lips`` markers) lies in the
+    lowest ``quantile`` of all frames are averaged.  Retargeting measures marker offsets
+    from this shape, so a closed mouth in the track maps to the face model's closed
+    neutral (offsets from the mean face would leave the lips apart there)."""
+    names = list(marker_names)
+    if not all(n in names for n in lips):
+        log.warning("no %s markers: the rest shape is the PCA mean (lips may not close on the face)", lips)
+        return None
+    a, b = names.index(lips[0]), names.index(lips[1])
+    frames = []
+    for m, v in zip(markers, valid):
+        m = np.asarray(m, dtype=np.float64)
+        m = m[np.asarray(v, bool) & np.all(np.isfinite(m.reshape(len(m), -1)), axis=1)]
+        if len(m):
+            frames.append(m - m.mean(axis=0) + mean)
+    if not frames:
+        return None
+    allf = np.concatenate(frames)
+    ap = np.linalg.norm(allf[:, a] - allf[:, b], axis=1)
+    closed = allf[ap <= np.quantile(ap, quantile)]
+    return closed.mean(axis=0)
+
+
 def face_targets(ds: Dataset, pca: FacePCA) -> list[np.ndarray]:
     """Per utterance (T, K) PCs of the centred markers (+ PCA mean); NaN on invalid frames."""
     return [pca.transform(u.centred_markers + pca.mean_) for u in ds.utterances]
@@ -255,7 +287,13 @@ def train_all(data_dir, out_dir, *, holdout: float = 0.0, face_methods=FACE_METH
     models = train_models(ds, face_methods=face_methods, head_methods=head_methods, progress=progress)
     meta = {**feature_meta(), "fps": ds.fps, "n_utterances": len(ds.utterances),
             "marker_names": list(ds.marker_names), "data": Path(data_dir).name, "holdout": holdout}
-    out = {"pca": save_model(models["pca"], pca_path(out_dir), meta=meta)}
+    rest = rest_shape([u.markers for u in ds.utterances], [u.valid for u in ds.utterances], ds.marker_names,
+                      models["pca"].mean_)
+    pca_meta = dict(meta)
+    if rest is not None:
+        pca_meta["rest_markers"] = rest.tolist()
+        pca_meta["rest_rule"] = f"mean of the frames with the lowest {REST_QUANTILE:.0%} lip aperture {LIP_MARKERS}"
+    out = {"pca": save_model(models["pca"], pca_path(out_dir), meta=pca_meta)}
     for m, est in models["face"].items():
         out[f"face_{m}"] = save_model(est, face_model_path(m, out_dir),
                                       meta={**meta, "method": m, "inputs": FACE_INPUTS[m]})

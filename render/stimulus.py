@@ -36,15 +36,17 @@ def _face_size(points: np.ndarray) -> float:
 
 def mode_weights(track, face: FaceModel) -> np.ndarray:
     """(T, K) face-model weights from a track: the track's marker motion (offsets from its
-    PCA mean), reflected into the model frame and scaled by relative face size, through
-    the face model's marker map.  Markers are matched by name."""
+    rest shape, the speaker's lips-closed posture, or its PCA mean when it has none),
+    reflected into the model frame and scaled by relative face size, through the face
+    model's marker map.  Markers are matched by name."""
     missing = [n for n in face.marker_names if n not in track.marker_names]
     if missing:
         raise AvstimError(f"the track has no markers {missing} that the face model needs; "
                           "use a track with the same marker names (GRID/OPTOTRAK layout)")
     idx = [track.marker_names.index(n) for n in face.marker_names]
-    offsets = grid_to_model(track.markers()[:, idx] - track.pca_mean[idx])
-    scale = _face_size(face.marker_positions()) / _face_size(grid_to_model(track.pca_mean[idx]))
+    ref = track.reference
+    offsets = grid_to_model(track.markers()[:, idx] - ref[idx])
+    scale = _face_size(face.marker_positions()) / _face_size(grid_to_model(ref[idx]))
     return face.weights_from_marker_offsets(scale * offsets)
 
 

@@ -120,7 +120,7 @@ def _excerpt(st: Stimulus, fps: float) -> tuple[np.ndarray, int]:
 def _measured_track(st: Stimulus, fps: float):
     """A FaceTrack from a FaceTrack .npz or a GRID motion .npz (markers projected on the
     shipped face PCA; invalid (NaN) frames interpolated)."""
-    from estimation.models import load_pca
+    from estimation.models import load_pca, pca_rest
     from estimation.track import FaceTrack
 
     with np.load(st.track, allow_pickle=False) as z:
@@ -136,7 +136,8 @@ def _measured_track(st: Stimulus, fps: float):
             markers = _interp_nan(markers.reshape(len(markers), -1)).reshape(markers.shape)
             pose = _interp_nan(pose)
             track = FaceTrack(fps=rate, face_pcs=pca.transform(markers), head_pose=pose, pca_mean=pca.mean_,
-                              pca_basis=pca.components_, marker_names=names, source=f"measured: {st.track}")
+                              pca_basis=pca.components_, marker_names=names, source=f"measured: {st.track}",
+                              rest=pca_rest(pca))
         else:
             raise AvstimError(f"{st.track}: neither a FaceTrack (.npz with pca_basis) nor a GRID motion file "
                               "(markers, head_pose); pass one of those as track")
@@ -156,7 +157,7 @@ def _excerpt_track(track, path, st: Stimulus, fps: float, n: int, fix: str):
                           f"frames {f}..{f + n - 1}; {fix}")
     return FaceTrack(fps=track.fps, face_pcs=track.face_pcs[f:f + n], head_pose=track.head_pose[f:f + n],
                      pca_mean=track.pca_mean, pca_basis=track.pca_basis, marker_names=track.marker_names,
-                     source=track.source)
+                     source=track.source, rest=track.rest)
 
 
 def _interp_nan(a: np.ndarray) -> np.ndarray:
