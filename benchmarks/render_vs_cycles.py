@@ -49,10 +49,16 @@ def _display(rgb, white):
     return np.clip(colour.cctf_encoding(np.clip(rgb / white, 0, 1), function="sRGB"), 0, 1).astype(np.float32)
 
 
+def image_white(ref):
+    """Error scale, the same for both renderers (their absolute units differ): the 99.5th
+    percentile of the reference image's mean RGB."""
+    return float(np.percentile(ref.mean(-1), 99.5))
+
+
 def errors(img, ref, white):
     import flip_evaluator
 
-    rmse = float(np.sqrt(np.mean((img - ref) ** 2)) / white)  # relative to the reference white
+    rmse = float(np.sqrt(np.mean((img - ref) ** 2)) / white)  # relative to the image's white
     _, flip, _ = flip_evaluator.evaluate(_display(ref, white), _display(img, white), "LDR")
     return rmse, float(flip)
 
@@ -66,11 +72,11 @@ def fit_time_to_error(spp, err, cpu_per_spp, target):
 
 def mitsuba_study(face, w, h, ref_spp):
     base = presets.get("perception", width=w, height=h, spp=ref_spp)
-    white = float(presets.reference_white(base).mean())
     r = FaceRenderer(face, base)
     v = r.posed_vertices(np.zeros(face.n_modes))
     r.set_vertices(v)
     ref = r.render_current(seed=12345)
+    white = image_white(ref)
     out = {}
     for weight in (1.0, 0.1):
         for sampler in SAMPLERS:
@@ -109,6 +115,7 @@ sc.render.resolution_x, sc.render.resolution_y = cfg["width"], cfg["height"]
 sc.render.resolution_percentage = 100
 sc.render.image_settings.file_format = "OPEN_EXR"
 sc.render.image_settings.color_depth = "32"
+sc.render.image_settings.color_mode = "RGB"
 sc.view_settings.view_transform = "Standard"
 sc.cycles.max_bounces = cfg["max_depth"]
 sc.cycles.use_denoising = False
@@ -193,7 +200,7 @@ def cycles_study(face, w, h, ref_spp, tmp):
         raise RuntimeError(f"blender failed (rc {r.returncode}): {r.stderr[-2000:]}")
     times = json.loads(line[0].split(" ", 1)[1])
     ref = read_exr(Path(tmp) / "ref.exr")[0]
-    white = float(np.percentile(ref.mean(-1), 99.5))
+    white = image_white(ref)
     rows = []
     for spp in SPPS:
         cpu, e_r, e_f = [], [], []
