@@ -41,7 +41,11 @@ _BASE = {
     # ambient's sampling weight at 0.1); CPU time to reach the independent sampler's 64-spp
     # error: multijitter 0.18-0.19x, stratified 0.28x.  multijitter also takes any spp
     # (stratified/ldsampler round to squares / powers of 2).  16 spp multijitter has lower
-    # error than 64 spp independent, hence spp 16.
+    # error than 64 spp independent, hence spp 16.  Against Blender Cycles 3.4.1 (Debian, CPU,
+    # same mesh/camera/lights, 2026-12-16, same benchmark, error relative to each renderer's
+    # own 1024-spp reference): CPU time to reach Cycles' 64-spp RMSE was 0.43x Cycles' for
+    # multijitter with the ambient weight 0.1 (the default), 0.55x with weight 1, 0.46x
+    # stratified, 6.2x independent.
     "max_depth": 5, "sampler": "multijitter",
     "camera": {"distance_mm": 700.0, "focal_mm": 85.0, "target": [0.0, -38.0, 0.0], "height_mm": 0.0},
     "background": {"reflectance": [0.18, 0.18, 0.18], "distance_mm": 450.0, "size_mm": 4000.0},
