@@ -162,7 +162,7 @@ class DisplayProfile:
     _lut_inv: object = None
     _L_max: np.ndarray | None = None  # per gun white luminance for gamma/lut
     _L_min: np.ndarray | None = None  # per gun black luminance for lut
-    _thresholds: dict = field(default_factory=dict, repr=False)  # bits -> (3, 2**bits - 1)
+    _thresholds: dict = field(default_factory=dict, repr=False, compare=False)  # cached decision levels
 
     @property
     def transfer(self) -> str:
