@@ -2,7 +2,8 @@
 
 Raw EMG (:mod:`.io`: npz recording folder, EDF/BDF, C3D) -> envelopes at the motion
 frame times (:mod:`.preprocess`) -> recurrent estimators of the face PCs
-(:mod:`.ar2`: paper Eq. 1; :mod:`.rnn`: paper Eq. 2; dispatcher :mod:`.methods`) run
+(:mod:`.ar2`: paper Eq. 1; :mod:`.rnn`: paper Eq. 2; :mod:`.ctxmlp`: window network +
+AR(1) error carry-over, the default; dispatcher :mod:`.methods`) run
 closed loop, optionally with resets to measured values (:mod:`.resets`); training and
 evaluation in :mod:`.train`; FaceTrack output in :mod:`.pipeline`; CLI in :mod:`.cli`.
 

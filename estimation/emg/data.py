@@ -13,8 +13,9 @@ shipped one on the 400 grid_s1_emg utterances) and stored with the EMG models.
 
 from __future__ import annotations
 
+import json
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +35,17 @@ class EMGUtterance:
     emg_env: np.ndarray  # (T, C) envelopes at the frame times
     markers: np.ndarray  # (T, M, 3) mm, NaN on invalid
     valid: np.ndarray  # (T,) bool
+    extra: dict = field(default_factory=dict)  # preprocess_key(settings) -> (T, F') features of other settings
+
+    def features(self, settings: dict | None = None) -> np.ndarray:
+        """``emg_env``, or the features of other preprocessing ``settings`` loaded as ``extra``."""
+        if settings is None:
+            return self.emg_env
+        key = preprocess_key(settings)
+        if key not in self.extra:
+            raise AvstimError(f"utterance {self.id}: EMG features for preprocessing {key} were not loaded; "
+                              "pass those settings to load_emg_dataset(extra=...)")
+        return self.extra[key]
 
     @property
     def centred_markers(self) -> np.ndarray:
@@ -59,8 +71,17 @@ class EMGDataset:
         return [u.id for u in self.utterances]
 
 
-def load_emg_utterance(data_dir, uid: str, *, preprocess: dict | None = None):
-    """One utterance -> (EMGUtterance, marker_names, channels, fps, emg_rate)."""
+def preprocess_key(settings: dict) -> str:
+    """Canonical text of preprocessing settings (json, sorted keys, tuples as lists)."""
+    return json.dumps({k: list(v) if isinstance(v, tuple) else v for k, v in settings.items()}, sort_keys=True)
+
+
+def load_emg_utterance(data_dir, uid: str, *, preprocess: dict | None = None, extra=()):
+    """One utterance -> (EMGUtterance, marker_names, channels, fps, emg_rate).
+
+    ``extra``: further preprocessing settings (dicts of ``emg_features`` keywords) whose
+    features are stored in ``EMGUtterance.extra`` (see :meth:`EMGUtterance.features`).
+    """
     npz = Path(data_dir) / f"{uid}.npz"
     if not npz.is_file():
         raise AvstimError(f"{npz}: file listed in the manifest is missing; restore it or drop the id")
@@ -78,17 +99,21 @@ def load_emg_utterance(data_dir, uid: str, *, preprocess: dict | None = None):
     T = markers.shape[0]
     valid = valid & np.all(np.isfinite(markers.reshape(T, -1)), axis=1)
     env = emg_features(emg, rate, np.arange(T) / fps, channels=channels, where=str(npz), **(preprocess or {}))
-    return EMGUtterance(uid, env, markers, valid), names, channels, fps, rate
+    more = {preprocess_key(pp): emg_features(emg, rate, np.arange(T) / fps, channels=channels, where=str(npz), **pp)
+            for pp in extra}
+    return EMGUtterance(uid, env, markers, valid, more), names, channels, fps, rate
 
 
-def load_emg_dataset(data_dir, ids=None, *, progress: bool = True, preprocess: dict | None = None) -> EMGDataset:
-    """Envelopes + markers for ``ids`` (default: all in the manifest)."""
+def load_emg_dataset(data_dir, ids=None, *, progress: bool = True, preprocess: dict | None = None,
+                     extra=()) -> EMGDataset:
+    """Envelopes + markers for ``ids`` (default: all in the manifest); ``extra``: see
+    :func:`load_emg_utterance`."""
     from tqdm import tqdm
 
     ids = list_ids(data_dir) if ids is None else list(ids)
     utts, first = [], None
     for uid in tqdm(ids, desc="emg", unit="utt", disable=not progress, leave=False):
-        u, names, ch, fps, rate = load_emg_utterance(data_dir, uid, preprocess=preprocess)
+        u, names, ch, fps, rate = load_emg_utterance(data_dir, uid, preprocess=preprocess, extra=extra)
         if first is None:
             first = (names, ch, fps, rate)
         elif (names, ch, fps) != first[:3]:

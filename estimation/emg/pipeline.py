@@ -31,7 +31,7 @@ log = logging.getLogger(__name__)
 def track_from_recording(rec, *, fps: float | None = None, method: str | None = None,
                          models_dir=None) -> FaceTrack:
     """:class:`EMGRecording` -> FaceTrack (see module docstring)."""
-    from .train import preprocess_settings
+    from .train import method_settings, preprocess_settings
 
     method = method or DEFAULT_EMG_METHOD
     if method not in EMG_METHODS:
@@ -50,8 +50,8 @@ def track_from_recording(rec, *, fps: float | None = None, method: str | None = 
         raise AvstimError(f"{rec.source}: the EMG lasts {dur * 1000:.0f} ms, less than 3 frames at {model_fps:g} fps; "
                           "pass a longer recording")
     times = np.arange(T) / model_fps
-    E = emg_features(rec.emg, rec.rate, times, channels=rec.channels, where=rec.source, fps=model_fps,
-                     **preprocess_settings(meta.get("preprocess")))
+    pp = method_settings(method, est, meta.get("preprocess")) or preprocess_settings(meta.get("preprocess"))
+    E = emg_features(rec.emg, rec.rate, times, channels=rec.channels, where=rec.source, fps=model_fps, **pp)
     y0 = np.zeros((2, pca.components_.shape[0]))
     if rec.markers is not None and rec.fps == model_fps and rec.markers.shape[1:] == pca.mean_.shape:
         m = rec.markers

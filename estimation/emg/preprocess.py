@@ -19,10 +19,20 @@ all zero-phase (``scipy.signal.sosfiltfilt`` / ``filtfilt``):
    the envelope: ``S = samples_per_frame`` samples per frame, at ``t_i + (j - (S-1)/2)
    / (S fps)`` for frame time ``t_i``, j = 0..S-1 (default S = 2, 20 Hz envelope);
 7. amplitude compression ``compress``: ``"sqrt"`` (default; sqrt of the envelope
-   clipped at 0, which evens out the skewed envelope distribution) or ``"none"``.
+   clipped at 0, which evens out the skewed envelope distribution), ``"log"`` (log of
+   the envelope, floored at 1e-3 x the take's median envelope of that channel) or
+   ``"none"``;
+8. level normalisation ``level``: ``"none"`` (default) or ``"take"``: every feature
+   column minus its mean over the take (with ``"log"``: each channel's gain removed,
+   e.g. electrode impedance or skin differing between sessions).
 
-Output columns are channel-major: column ``c * S + j`` is channel ``c``, sample ``j``
-(:func:`feature_names` gives ``"<channel>@<offset ms>"``).
+Multi-scale windows (method ``emg-ctx-mlp``): ``envelope_hz`` may be a list of
+cut-offs (one envelope per cut-off) and ``offsets_ms`` a list of sample offsets
+around each frame time (replacing the ``samples_per_frame`` grid).
+
+Output columns are channel-major: for channel ``c``, cut-off ``i``, offset ``j``
+column ``(c * n_cut + i) * S + j`` (:func:`feature_names` gives
+``"<channel>@<offset ms>"``, or ``"<channel>@<cut>Hz<offset ms>"`` with several cut-offs).
 
 Channel names are carried through unchanged.  Input checks (see ``check_emg``):
 a rate below twice the band edge, flat channels, NaN runs longer than
@@ -45,7 +55,9 @@ BAND = (20.0, 450.0)
 MAINS = (50.0, 60.0)
 ENVELOPE_HZ = 20.0
 SAMPLES_PER_FRAME = 2
-COMPRESS = ("sqrt", "none")
+COMPRESS = ("sqrt", "log", "none")
+LEVELS = ("none", "take")
+LOG_FLOOR = 1e-3
 MAX_NAN_RUN_S = 0.05
 FLAT_SD = 1e-9
 
@@ -143,11 +155,16 @@ def filter_emg(x: np.ndarray, rate: float, *, band=BAND, order: int = 4, mains=M
     return signal.sosfiltfilt(sos, y, axis=0, padlen=padlen)
 
 
-def envelope(x: np.ndarray, rate: float, cutoff_hz: float, *, order: int = 4) -> np.ndarray:
-    """Full-wave rectification + zero-phase Butterworth low-pass.  x (N, C) -> (N, C)."""
+def envelope(x: np.ndarray, rate: float, cutoff_hz: float, *, order: int = 4, padtype: str = "odd") -> np.ndarray:
+    """Full-wave rectification + zero-phase Butterworth low-pass.  x (N, C) -> (N, C).
+
+    ``padtype`` of ``sosfiltfilt``: ``"odd"`` (the shipped ``sqrt`` features) can drive the
+    envelope of the first/last samples towards 0; ``"even"`` (mirror) keeps it at the
+    local level (used with ``compress="log"``, where values near 0 would dominate).
+    """
     sos = signal.butter(order, cutoff_hz, btype="lowpass", fs=rate, output="sos")
     padlen = min(x.shape[0] - 1, int(3 * rate / cutoff_hz))
-    return signal.sosfiltfilt(sos, np.abs(x), axis=0, padlen=padlen)
+    return signal.sosfiltfilt(sos, np.abs(x), axis=0, padlen=padlen, padtype=padtype)
 
 
 def sample_offsets(fps: float, samples_per_frame: int) -> np.ndarray:
@@ -156,28 +173,37 @@ def sample_offsets(fps: float, samples_per_frame: int) -> np.ndarray:
     return (np.arange(S) - (S - 1) / 2) / (S * float(fps))
 
 
-def feature_names(channels, fps: float, samples_per_frame: int = SAMPLES_PER_FRAME) -> list[str]:
-    """Names of the (C * S,) feature columns, channel-major."""
-    off = sample_offsets(fps, samples_per_frame)
-    return [f"{c}@{o * 1000:+.0f}ms" for c in channels for o in off]
+def feature_names(channels, fps: float, samples_per_frame: int = SAMPLES_PER_FRAME, *, envelope_hz=None,
+                  offsets_ms=None) -> list[str]:
+    """Names of the (C * n_cut * S,) feature columns, channel-major (see module docstring)."""
+    off = (np.asarray(offsets_ms, dtype=float) / 1000 if offsets_ms is not None
+           else sample_offsets(fps, samples_per_frame))
+    cuts = np.atleast_1d(envelope_hz) if envelope_hz is not None else np.array([ENVELOPE_HZ])
+    if cuts.size == 1:
+        return [f"{c}@{o * 1000:+.0f}ms" for c in channels for o in off]
+    return [f"{c}@{f:g}Hz{o * 1000:+.0f}ms" for c in channels for f in cuts for o in off]
 
 
 def emg_features(emg, rate, frame_times, *, channels=None, where: str = "EMG", band=BAND, mains=MAINS,
                  envelope_hz: float = ENVELOPE_HZ, samples_per_frame: int = SAMPLES_PER_FRAME,
                  compress: str = "sqrt", order: int = 4, notch_q: float = 30.0,
-                 max_nan_run_s: float = MAX_NAN_RUN_S, fps: float | None = None) -> np.ndarray:
-    """Raw EMG (N, C) at ``rate`` Hz -> envelope features (T, C * S) at ``frame_times`` (T,) s.
+                 max_nan_run_s: float = MAX_NAN_RUN_S, fps: float | None = None, offsets_ms=None,
+                 level: str = "none") -> np.ndarray:
+    """Raw EMG (N, C) at ``rate`` Hz -> envelope features (T, C * n_cut * S) at ``frame_times`` (T,) s.
 
     Sample ``k`` of ``emg`` is at ``k / rate`` s on the frame clock.  ``fps`` defaults
-    to 1 / the median frame spacing (25 for a single frame).  Raises
-    :class:`AvstimError` (see :func:`check_emg`) and when the EMG ends before the last
-    frame time.
+    to 1 / the median frame spacing (25 for a single frame).  ``envelope_hz``: one
+    cut-off or a list (n_cut); ``offsets_ms``: sample offsets (S,) around each frame
+    time (default: ``samples_per_frame`` evenly spaced).  Raises :class:`AvstimError`
+    (see :func:`check_emg`) and when the EMG ends before the last frame time.
     """
     t = np.asarray(frame_times, dtype=np.float64)
     if t.ndim != 1 or t.size < 1 or not np.all(np.isfinite(t)):
         raise AvstimError(f"{where}: frame_times has shape {t.shape}; expected finite (T,) seconds")
     if compress not in COMPRESS:
         raise AvstimError(f"emg_features: compress={compress!r} is unknown; choose one of: {', '.join(COMPRESS)}")
+    if level not in LEVELS:
+        raise AvstimError(f"emg_features: level={level!r} is unknown; choose one of: {', '.join(LEVELS)}")
     x = check_emg(emg, rate, channels, where=where, band=band, max_nan_run_s=max_nan_run_s)
     rate = float(rate)
     dur = x.shape[0] / rate
@@ -186,14 +212,31 @@ def emg_features(emg, rate, frame_times, *, channels=None, where: str = "EMG", b
                           "the EMG is shorter than the motion: pass the full recording or cut the motion to the EMG")
     if fps is None:
         fps = 1.0 / float(np.median(np.diff(t))) if t.size > 1 else 25.0
-    S = int(samples_per_frame)
-    cut = min(float(envelope_hz), 0.45 * fps * S)
-    y = filter_emg(x, rate, band=band, order=order, mains=mains, notch_q=notch_q)
-    env = envelope(y, rate, cut, order=order)
+    if offsets_ms is None:
+        off = sample_offsets(fps, samples_per_frame)
+    else:
+        off = np.asarray(offsets_ms, dtype=np.float64).ravel() / 1000.0
+        if off.size < 1 or not np.all(np.isfinite(off)):
+            raise AvstimError(f"emg_features: offsets_ms={offsets_ms!r}; pass finite sample offsets in ms")
+    S = off.size
+    cuts = np.atleast_1d(np.asarray(envelope_hz, dtype=np.float64))
+    if cuts.ndim != 1 or not np.all(cuts > 0):
+        raise AvstimError(f"emg_features: envelope_hz={envelope_hz!r}; pass positive cut-off(s) in Hz")
+    y = filter_emg(x, rate, band=tuple(band), order=order, mains=tuple(mains), notch_q=notch_q)
     ts = np.arange(x.shape[0]) / rate
-    tq = (t[:, None] + sample_offsets(fps, S)[None, :]).ravel()
-    out = np.stack([np.interp(tq, ts, env[:, c]).reshape(t.size, S) for c in range(env.shape[1])], axis=1)
-    out = out.reshape(t.size, -1)
+    tq = (t[:, None] + off[None, :]).ravel()
+    blocks = []  # per cut-off: (T, C, S)
+    for f in cuts:
+        env = envelope(y, rate, min(float(f), 0.45 * fps * S), order=order,
+                       padtype="even" if compress == "log" else "odd")
+        if compress == "log":
+            floor = LOG_FLOOR * np.maximum(np.median(np.abs(env), axis=0), 1e-300)
+            env = np.log(np.maximum(env, floor))
+        blocks.append(np.stack([np.interp(tq, ts, env[:, c]).reshape(t.size, S) for c in range(env.shape[1])],
+                               axis=1))
+    out = np.stack(blocks, axis=2).reshape(t.size, -1)  # (T, C, n_cut, S) channel-major
     if compress == "sqrt":
         out = np.sqrt(np.maximum(out, 0.0))
+    if level == "take":
+        out = out - out.mean(axis=0)
     return out

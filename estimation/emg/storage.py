@@ -28,9 +28,10 @@ RETRAIN_HINT = "retrain with 'avstim estimate train-emg --data ../shared/data/gr
 def _classes() -> dict:
     from ..pca import FacePCA
     from .ar2 import AR2
+    from .ctxmlp import EMGContextMLP
     from .rnn import RecurrentNN
 
-    return {c.__name__: c for c in (FacePCA, AR2, RecurrentNN)}
+    return {c.__name__: c for c in (FacePCA, AR2, RecurrentNN, EMGContextMLP)}
 
 
 def save_emg_model(estimator, path, *, meta: dict | None = None) -> Path:

@@ -19,6 +19,7 @@ Scores per method and reset threshold (``none``, 2, 5, 15 mm; see
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 
 import numpy as np
@@ -26,8 +27,8 @@ import numpy as np
 from render.errors import AvstimError
 
 from ..train import list_ids, split_ids
-from .data import EMGDataset, fit_emg_pca, load_emg_dataset, pc_targets
-from .methods import EMG_METHODS, make_emg_estimator
+from .data import EMGDataset, fit_emg_pca, load_emg_dataset, pc_targets, preprocess_key
+from .methods import EMG_METHODS, METHOD_PREPROCESS, make_emg_estimator
 from .storage import EMG_MODELS_DIR, emg_model_path, emg_pca_path, load_emg_set, save_emg_model
 
 log = logging.getLogger(__name__)
@@ -45,15 +46,43 @@ def preprocess_settings(meta_pp: dict | None = None) -> dict:
     return {**pp, "band": tuple(pp["band"]), "mains": tuple(pp["mains"])}
 
 
+def method_settings(method: str, est=None, base: dict | None = None) -> dict | None:
+    """A method's own preprocessing settings, or None where it uses the set's (``base``).
+
+    Loaded models (with ``.meta``) carry theirs in ``meta["preprocess"]``; unsaved ones
+    follow :data:`estimation.emg.methods.METHOD_PREPROCESS`.
+    """
+    meta = getattr(est, "meta", None)
+    if meta is None:
+        return METHOD_PREPROCESS.get(method)
+    pp = meta.get("preprocess")
+    if pp is None or (base is not None and preprocess_key(pp) == preprocess_key(base)):
+        return None
+    return pp
+
+
+def extra_settings(models: dict) -> list[dict]:
+    """The distinct own preprocessing settings of the methods of a model set."""
+    base = getattr(models["pca"], "meta", {}).get("preprocess")
+    out = {}
+    for m, est in models["methods"].items():
+        pp = method_settings(m, est, base)
+        if pp is not None:
+            out[preprocess_key(pp)] = pp
+    return list(out.values())
+
+
 def train_emg_models(ds: EMGDataset, methods=EMG_METHODS) -> dict:
-    """Fit the face PCA and every method on ``ds``."""
+    """Fit the face PCA and every method on ``ds`` (loaded with the methods' own settings as ``extra``)."""
     pca = fit_emg_pca(ds)
     Y = pc_targets(ds, pca)
-    E = [u.emg_env for u in ds.utterances]
     out = {"pca": pca, "methods": {}}
     for m in methods:
+        E = [u.features(METHOD_PREPROCESS.get(m)) for u in ds.utterances]
         log.info("training EMG method %s on %d utterances", m, len(E))
+        t0 = time.perf_counter()
         out["methods"][m] = make_emg_estimator(m).fit(E, Y)
+        log.info("trained EMG method %s in %.1f s", m, time.perf_counter() - t0)
     return out
 
 
@@ -66,7 +95,8 @@ def _meta(ds: EMGDataset, data_dir, holdout: float) -> dict:
 def _write_set(models: dict, out_dir, meta: dict) -> dict:
     out = {"pca": save_emg_model(models["pca"], emg_pca_path(out_dir), meta=meta)}
     for m, est in models["methods"].items():
-        out[m] = save_emg_model(est, emg_model_path(m, out_dir), meta={**meta, "method": m})
+        own = {"preprocess": METHOD_PREPROCESS[m]} if m in METHOD_PREPROCESS else {}
+        out[m] = save_emg_model(est, emg_model_path(m, out_dir), meta={**meta, "method": m, **own})
     return out
 
 
@@ -78,7 +108,8 @@ def train_all_emg(data_dir, out_dir=None, *, methods=EMG_METHODS, progress: bool
     """
     out_dir = Path(out_dir or EMG_MODELS_DIR)
     ids = list_ids(data_dir)
-    ds = load_emg_dataset(data_dir, ids, progress=progress, preprocess=preprocess_settings(PREPROCESS))
+    ds = load_emg_dataset(data_dir, ids, progress=progress, preprocess=preprocess_settings(PREPROCESS),
+                          extra=[METHOD_PREPROCESS[m] for m in methods if m in METHOD_PREPROCESS])
     train_ids, _ = split_ids(ids, HOLDOUT)
     paths = {}
     for sub, part, hold in (("split", ds.subset(train_ids), HOLDOUT), (None, ds, 0.0)):
@@ -121,12 +152,14 @@ def score_emg(ds: EMGDataset, models: dict, thresholds=THRESHOLDS, *, keep_runs=
     if not used:
         raise AvstimError("score_emg: no utterance with measured frames 0 and 1 and >= 2 later frames to score")
     dur = sum(u.valid.size / ds.fps for u, _ in used)
+    base = getattr(pca, "meta", {}).get("preprocess")
     for m, est in models["methods"].items():
         res = {}
+        pp = method_settings(m, est, base)
         for thr in thresholds:
             pa, pb, ma, mb, n_res = [], [], [], [], 0
             for u, y in used:
-                yh, rs = simulate_utterance(est, pca, u.emg_env, y, thr)
+                yh, rs = simulate_utterance(est, pca, u.features(pp), y, thr)
                 v = u.valid.copy()
                 v[:2] = False
                 n_res += rs.size
@@ -175,7 +208,7 @@ def evaluate_emg(data_dir, *, models_dir=None, methods=EMG_METHODS, plots_dir=No
     d, models, test, trained = chosen
     pp = preprocess_settings(models["pca"].meta.get("preprocess"))
     _check_compatible(models, data_dir, test[0], pp)
-    ds = load_emg_dataset(data_dir, test, progress=progress, preprocess=pp)
+    ds = load_emg_dataset(data_dir, test, progress=progress, preprocess=pp, extra=extra_settings(models))
     keep = tuple(plot_ids or test[:3]) if plots_dir else ()
     res = score_emg(ds, models, keep_runs=keep)
     res["split"] = (f"models in {d} (trained on {len(trained)} utterances); scored on the {len(test)} utterances "

@@ -95,3 +95,30 @@ def _nanrun(x):
 def test_bad_input(emg, rate, frames, match):
     with pytest.raises(AvstimError, match=match):
         emg_features(emg, rate, frames, channels=["A", "B", "C"], where="take.npz")
+
+
+def test_multiscale_log_take_level_features():
+    """Several cut-offs x offsets, channel-major; log + take-level normalisation removes each
+    channel's gain (a channel recorded 3x louder gives the same features)."""
+    from estimation.emg.ctxmlp import WINDOW_PREPROCESS as W
+
+    rng = np.random.default_rng(4)
+    n = 3000
+    t = np.arange(n) / RATE
+    env = 1.0 + 0.9 * np.sin(2 * np.pi * 2.0 * t)
+    emg = np.stack([env * _carrier(rng, n), _carrier(rng, n)], axis=1)
+    frames = np.arange(75) * 0.04
+    F = emg_features(emg, RATE, frames, channels=["A", "B"], **W)
+    n_cut, S = len(W["envelope_hz"]), len(W["offsets_ms"])
+    assert F.shape == (75, 2 * n_cut * S) and np.allclose(F.mean(axis=0), 0, atol=1e-9)
+    names = feature_names(["A", "B"], 25.0, envelope_hz=W["envelope_hz"], offsets_ms=W["offsets_ms"])
+    assert len(names) == F.shape[1] and names[0] == "A@4Hz-15ms" and names[n_cut * S] == "B@4Hz-15ms"
+    loud = emg * np.array([3.0, 1.0])
+    assert np.allclose(emg_features(loud, RATE, frames, **W), F, atol=1e-6)
+    # the 4 Hz log envelope of channel A follows the true (log) envelope
+    inner = slice(5, -5)
+    assert np.corrcoef(F[inner, 0], np.log(np.interp(frames - 0.015, t, env))[inner])[0, 1] > 0.9
+    # channel B (constant envelope) varies far less than A
+    assert F[:, n_cut * S].std() < 0.5 * F[:, 0].std()
+    with pytest.raises(AvstimError, match="level='gain' is unknown"):
+        emg_features(emg, RATE, frames, level="gain")

@@ -15,7 +15,7 @@ from estimation.emg.data import load_emg_dataset, pc_targets
 from estimation.emg.methods import EMG_METHODS
 from estimation.emg.pipeline import track_from_emg
 from estimation.emg.storage import EMG_MODELS_DIR, load_emg_set
-from estimation.emg.train import THRESHOLDS, list_ids, preprocess_settings, split_ids
+from estimation.emg.train import THRESHOLDS, extra_settings, list_ids, method_settings, preprocess_settings, split_ids
 from estimation.track import FaceTrack
 
 SPLIT = EMG_MODELS_DIR / "split"
@@ -27,7 +27,7 @@ def heldout(emg_dir):
     _, test = split_ids(list_ids(emg_dir), 0.2)
     assert not set(test) & set(models["pca"].meta["train_ids"])
     pp = preprocess_settings(models["pca"].meta["preprocess"])
-    ds = load_emg_dataset(emg_dir, test, progress=False, preprocess=pp)
+    ds = load_emg_dataset(emg_dir, test, progress=False, preprocess=pp, extra=extra_settings(models))
     return ds, models
 
 
@@ -61,18 +61,30 @@ def test_recurrent_nn_beats_ar2_at_5mm(evaluation):
         assert np.mean(th["2"]["r_pc"]) > np.mean(th["none"]["r_pc"])
 
 
+def test_emg_ctx_mlp_beats_recurrent_nn_ctx(evaluation):
+    """The default window method tracks better than the best paper-style recurrence at every
+    threshold, within the issue's reset budget at 5 mm."""
+    th = evaluation["methods"]
+    for thr in THRESHOLDS:
+        new, old = th["emg-ctx-mlp"]["thresholds"][thr], th["recurrent-nn-ctx"]["thresholds"][thr]
+        assert np.mean(new["r_pc"]) > np.mean(old["r_pc"]) and new["r_T"] > old["r_T"], thr
+    assert th["emg-ctx-mlp"]["thresholds"]["5"]["resets_per_s"] <= 0.5
+
+
 def test_closed_loop_stability_without_resets(heldout):
     """Bound: with resets off, every estimated PC stays within 1.5 x the largest |PC| of the
     measured held-out data, on every held-out utterance and on 60 s of their EMG in one run."""
     ds, models = heldout
     Y = pc_targets(ds, models["pca"])
     bound = 1.5 * np.nanmax(np.abs(np.concatenate(Y)), axis=0)
-    for m in ("recurrent-nn", "recurrent-nn-ctx"):
+    base = models["pca"].meta["preprocess"]
+    for m in ("recurrent-nn", "recurrent-nn-ctx", "emg-ctx-mlp"):
         est = models["methods"][m]
+        pp = method_settings(m, est, base)
         for u, y in zip(ds.utterances, Y):
-            yh = est.predict(u.emg_env, y[:2])
+            yh = est.predict(u.features(pp), y[:2])
             assert np.all(np.abs(yh) <= bound), (m, u.id, np.abs(yh).max(axis=0), bound)
-        long = np.concatenate([u.emg_env for u in ds.utterances[:20]])  # 60 s
+        long = np.concatenate([u.features(pp) for u in ds.utterances[:20]])  # 60 s
         yh = est.predict(long, Y[0][:2])
         assert np.all(np.abs(yh) <= bound), (m, np.abs(yh).max(axis=0), bound)
 
