@@ -73,13 +73,15 @@ def test_fast_codes_equal_the_transfer_function_rounded(spec, bits, lut_file):
     thr = prof.thresholds(bits)
     t = thr[:, :: max(1, thr.shape[1] // 300)].T
     x = np.concatenate([rng.random((3000, 3)) * 1.2, rng.random((2000, 3)) ** 8, t, np.nextafter(t, 0),
-                        np.nextafter(t, 2), [[np.nan, -1.0, np.inf], [0.0, 1.0, -np.inf]]])[None]
+                        np.nextafter(t, 2), [[2.0, -1.0, np.inf], [0.0, 1.0, -np.inf]]])[None]
     top = (1 << bits) - 1
     want = np.rint(prof.encode(x)[0] * top)
     got, clipped = prof.codes(x, bits)
     assert got.dtype == (np.uint8 if bits == 8 else np.uint16)
     assert np.array_equal(got, want)
-    assert clipped == pytest.approx(np.mean((np.nan_to_num(x, nan=0.0) > 1).any(-1)))
+    assert clipped == pytest.approx(np.mean((x > 1).any(-1)))
+    # NaN is black (colour's LUT interpolation leaves NaN undefined, so it is not compared)
+    assert np.array_equal(prof.codes(np.array([[[np.nan, 0.5, np.nan]]]), bits)[0][0, 0, [0, 2]], [0, 0])
 
 
 def test_reference_white_reaches_display_white():
