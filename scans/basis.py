@@ -9,7 +9,9 @@ Here the postures are offsets from the neutral in the template's topology (regis
 scans, or expression targets such as the MakeHuman Face Units).  Modes are the principal
 directions of the offsets about the neutral (no mean removal: weight 0 = neutral), K
 chosen by explained variance.  The marker map is a ridge regression from marker offsets
-to mode weights, fitted on random sparse blends of the postures.
+to mode weights, fitted on random sparse blends of the postures; its penalty is a number or
+chosen by leave-one-posture-out (``alpha='loo'``, :func:`choose_alpha`; on scan-sim sim01's
+registered postures the best is alpha = 1, interior to the 1e-6..1e2 grid).
 """
 
 from __future__ import annotations
@@ -39,13 +41,69 @@ def deformation_modes(offsets: np.ndarray, *, variance: float = 0.99, max_modes:
     return vt[:K].reshape(K, -1, 3), sv[:K], ratio[:K]
 
 
+ALPHAS = tuple(10.0 ** np.arange(-6.0, 2.5, 0.5))
+
+
+def _blend_weights(rng, n_samples: int, n_postures: int) -> np.ndarray:
+    """(S, P) random sparse blends (each posture active with prob. 0.2, weight in [0, 1]); the
+    first P rows are the postures themselves."""
+    W = rng.uniform(0, 1, (n_samples, n_postures)) * (rng.uniform(0, 1, (n_samples, n_postures)) < 0.2)
+    W[: n_postures] = np.eye(n_postures)
+    return W
+
+
+def _ridge(X: np.ndarray, Y: np.ndarray, alpha: float):
+    """Ridge map Y ~ X A^T + b (X (S, d), Y (S, K)); the penalty is alpha x the mean feature
+    variance, so alpha does not depend on the units.  Returns A (K, d), b (K,)."""
+    Xc = X - X.mean(0)
+    Yc = Y - Y.mean(0)
+    scale = alpha * np.trace(Xc.T @ Xc) / Xc.shape[1]
+    A = np.linalg.solve(Xc.T @ Xc + scale * np.eye(Xc.shape[1]), Xc.T @ Yc).T
+    return A, Y.mean(0) - A @ X.mean(0)
+
+
+def choose_alpha(P: np.ndarray, mv: np.ndarray, *, variance: float = 0.99, alphas=ALPHAS, seed: int = 0,
+                 n_samples: int = 2000) -> tuple[float, dict]:
+    """Ridge alpha of the marker map by leave-one-posture-out: for each posture, the modes and a
+    map are built from the others alone and predict it from its marker offsets (an unseen
+    posture, as a track will bring); the alpha with the smallest mean vertex error (mm) wins.
+    P (P, N, 3) offsets, mv (M,) marker vertices.  Returns (alpha, {alpha: mean error mm});
+    with fewer than 3 postures there is nothing to hold out and 1e-2 is returned."""
+    P = np.asarray(P, np.float64)
+    if P.ndim != 3 or P.shape[2] != 3:
+        raise AvstimError(f"choose_alpha: posture offsets {P.shape}; expected (P, N, 3)")
+    if len(P) < 3:
+        return 1e-2, {}
+    rng = np.random.default_rng(seed)
+    folds = []
+    for p in range(len(P)):
+        others = P[np.delete(np.arange(len(P)), p)]
+        modes, _, _ = deformation_modes(others, variance=variance)
+        Mflat = modes.reshape(len(modes), -1)
+        W = _blend_weights(rng, n_samples, len(others))
+        folds.append((W @ others[:, mv].reshape(len(others), -1), W @ (others.reshape(len(others), -1) @ Mflat.T),
+                      Mflat, P[p]))
+    scores = {}
+    for a in alphas:
+        errs = []
+        for X, Y, Mflat, target in folds:
+            A, b = _ridge(X, Y, a)
+            w = A @ target[mv].ravel() + b
+            errs.append(np.linalg.norm((w @ Mflat).reshape(-1, 3) - target, axis=1).mean())
+        scores[float(a)] = float(np.mean(errs))
+    best = min(scores, key=scores.get)
+    log.info("marker map alpha %.3g by leave-one-posture-out (%.3f mm)", best, scores[best])
+    return best, scores
+
+
 def build_face_model(template, marker_vertex: dict[str, int], postures: dict[str, np.ndarray], *,
-                     variance: float = 0.99, alpha: float = 1e-2, n_samples: int = 4000,
+                     variance: float = 0.99, alpha: float | str = 1e-2, n_samples: int = 4000,
                      min_marker_mm: float = 1.0, seed: int = 0, provenance: dict | None = None) -> FaceModel:
     """Face model from a template, named marker vertices and posture offsets (N, 3) mm.
 
     Postures that move no marker by ``min_marker_mm`` (eyes, brows, tongue) are left out:
-    markers cannot drive them.
+    markers cannot drive them.  alpha: ridge penalty of the marker map, or 'loo' to choose it by
+    leave-one-posture-out (:func:`choose_alpha`).
     """
     names = list(marker_vertex)
     mv = np.array([marker_vertex[n] for n in names])
@@ -55,25 +113,26 @@ def build_face_model(template, marker_vertex: dict[str, int], postures: dict[str
     P = np.stack(list(keep.values()))
     modes, sv, ratio = deformation_modes(P, variance=variance)
     K = len(modes)
-    # random sparse blends of the postures (each active with prob. 0.2, weight in [0, 1])
     rng = np.random.default_rng(seed)
-    W = rng.uniform(0, 1, (n_samples, len(P))) * (rng.uniform(0, 1, (n_samples, len(P))) < 0.2)
-    W[: len(P)] = np.eye(len(P))
+    W = _blend_weights(rng, n_samples, len(P))
     flatP = P.reshape(len(P), -1)
     mode_w = (W @ flatP) @ modes.reshape(K, -1).T  # (S, K)
     markers = (W @ P[:, mv].reshape(len(P), -1))  # (S, 3M)
-    Xc = markers - markers.mean(0)
-    Yc = mode_w - mode_w.mean(0)
-    scale = alpha * np.trace(Xc.T @ Xc) / Xc.shape[1]
-    A = np.linalg.solve(Xc.T @ Xc + scale * np.eye(Xc.shape[1]), Xc.T @ Yc).T  # (K, 3M)
-    b = mode_w.mean(0) - A @ markers.mean(0)
+    alpha_scores = None
+    if isinstance(alpha, str):
+        if alpha != "loo":
+            raise AvstimError(f"build_face_model: alpha={alpha!r}; pass a number or 'loo'")
+        alpha, alpha_scores = choose_alpha(P, mv, variance=variance, seed=seed, n_samples=min(n_samples, 2000))
+    A, b = _ridge(markers, mode_w, alpha)
     resid = np.sqrt(((markers @ A.T + b - mode_w) ** 2).mean())
     log.info("face model: %d postures -> %d modes (%.1f%% variance), marker-map rms residual %.3g",
              len(P), K, 100 * ratio.sum(), resid)
     limit = 1.2 * np.abs(mode_w).max(0)
     prov = dict(provenance or {})
     prov.update({"postures": list(keep), "n_modes": K, "explained_variance": float(ratio.sum()),
-                 "marker_map_alpha": alpha, "marker_map_rms": float(resid)})
+                 "marker_map_alpha": float(alpha), "marker_map_rms": float(resid)})
+    if alpha_scores is not None:
+        prov["marker_map_alpha_loo_mm"] = alpha_scores
     return FaceModel(vertices=template.vertices, faces=template.faces, face_part=template.face_part,
                      part_names=template.part_names, modes=modes, marker_vertex=mv, marker_names=names,
                      marker_map=A, marker_map_bias=b, weight_limit=limit, provenance=prov)

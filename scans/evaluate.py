@@ -13,7 +13,8 @@ position lies within 2 mm of the scan surface:
 * loo_basis: each non-neutral posture reconstructed by the PCA basis of the others
   (projection of its registered offset), mapped back to its scan frame
 * marker_map: each non-neutral posture predicted from its scan's landmarks alone by the
-  marker map of a face model built from the other postures
+  marker map of a face model built from the other postures (ridge alpha chosen by
+  leave-one-posture-out within those, ``marker_alpha='loo'``)
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from render.errors import AvstimError
 from scans.align import Similarity, procrustes, robust_procrustes
 from scans.basis import build_face_model, deformation_modes
 from scans.intake import load_landmarks, load_scan
+from scans.nicp import NonRigidICP
 from scans.register import register
 
 log = logging.getLogger(__name__)
@@ -54,9 +56,19 @@ def rigid_to(src_V: np.ndarray, dst_V: np.ndarray, idx: np.ndarray, n_iter: int 
     return T
 
 
+def posture_nicp() -> NonRigidICP:
+    """Non-rigid ICP for a posture started from the person's registered neutral: already the
+    person's shape, so the schedule starts less stiff (the mouth and jaw must move on their own),
+    and :func:`scans.register.static_anchor` holds what did not move (register's default
+    ``hold_static`` with start vertices).  On scan-sim sim01 jawOpen: 2.12 -> 1.46 mm mean."""
+    return NonRigidICP(stiffness=(20.0, 10.0, 5.0, 2.0, 1.0), max_dist_mm=(10.0, 6.0, 4.0, 3.0, 2.5),
+                       normal_search_mm=(20.0, 10.0, 0.0, 0.0, 0.0), normal_refine=2)
+
+
 def register_subject(template, folder: Path, *, postures=None, nicp_factory=None, progress=None) -> dict:
-    """Register every posture; the neutral first (template -> scan, with scale), the others
-    from the registered neutral.  Returns {posture: dict(registration, scan, landmarks)}."""
+    """Register every posture; the neutral first (template -> scan, with scale, default
+    :class:`NonRigidICP`), the others from the registered neutral (:func:`posture_nicp`, holding
+    the parts that did not move).  Returns {posture: dict(registration, scan, landmarks)}."""
     folder = Path(folder)
     names = postures or subject_postures(folder)
     if names[0] != "neutral":
@@ -66,7 +78,10 @@ def register_subject(template, folder: Path, *, postures=None, nicp_factory=None
     for name in names:
         scan = load_scan(folder / f"{name}.ply")
         lm = load_landmarks(folder / f"{name}.landmarks.json", required=template.landmark_names)
-        nicp = nicp_factory() if nicp_factory else None
+        if nicp_factory:
+            nicp = nicp_factory()
+        else:
+            nicp = NonRigidICP() if neutral_V is None else posture_nicp()
         reg = register(template, scan, lm, nicp=nicp, scale=neutral_V is None, start_vertices=neutral_V)
         if neutral_V is None:
             neutral_V = reg.vertices
@@ -93,7 +108,7 @@ def _err(V, truth, sel):
 
 
 def evaluate_subject(template, folder: Path, *, postures=None, nicp_factory=None, face_region=None,
-                     progress=None, basis_variance: float = 0.999) -> dict:
+                     progress=None, basis_variance: float = 0.999, marker_alpha="loo") -> dict:
     folder = Path(folder)
     regs = register_subject(template, folder, postures=postures, nicp_factory=nicp_factory, progress=progress)
     if face_region is None:
@@ -144,7 +159,7 @@ def evaluate_subject(template, folder: Path, *, postures=None, nicp_factory=None
         # marker map from the other postures; landmarks of this posture alone
         tmpl_like = _TemplateLike(N, template)
         fm = build_face_model(tmpl_like, dict(zip(lm_names, lm_idx)), {n: off[n][0] for n in others},
-                              variance=basis_variance, min_marker_mm=0.5)
+                              variance=basis_variance, min_marker_mm=0.5, alpha=marker_alpha)
         pts = np.stack([regs[name]["landmarks"]["points"][n] for n in fm.marker_names])
         Tl, _ = robust_procrustes(pts, N[fm.marker_vertex], scale=False)
         offs = Tl.apply(pts) - N[fm.marker_vertex]

@@ -57,8 +57,9 @@ class _Mesh:
         self.vertices, self.faces, self.face_part, self.part_names = vertices, faces, face_part, part_names
 
 
-def build_from_registered(path, *, variance: float = 0.99):
-    """FaceModel from a registered-postures file."""
+def build_from_registered(path, *, variance: float = 0.99, alpha="loo"):
+    """FaceModel from a registered-postures file; alpha: the marker map's ridge penalty, by
+    default chosen by leave-one-posture-out (:func:`scans.basis.choose_alpha`)."""
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -80,7 +81,7 @@ def build_from_registered(path, *, variance: float = 0.99):
     mv = {str(n): int(i) for n, i in zip(d["landmark_names"], d["landmark_vertex"])}
     prov = json.loads(str(d.get("provenance", "{}")))
     prov["registered_file"] = str(path)
-    face = build_face_model(mesh, mv, postures, variance=variance, min_marker_mm=0.5, provenance=prov)
+    face = build_face_model(mesh, mv, postures, variance=variance, min_marker_mm=0.5, alpha=alpha, provenance=prov)
     if "uv" in d:
         face.uv = d["uv"].astype(np.float64)
     return face

@@ -12,9 +12,23 @@ scipy.sparse), the correspondences are recomputed and the solve repeated until X
 changing; then alpha is lowered.  Correspondences are dropped where the closest scan
 point is on the scan's border (holes, the edge of what the scanner saw), farther than a
 distance or with normals more than an angle apart (Amberg Sec. 3.3; Turk & Levoy 1994),
-so regions the scan does not cover follow the stiffness term.  In the last stages the
-target is the closest point's tangent plane (point-to-plane) so that the template can
-slide along the surface, leaving the tangential placement to stiffness and landmarks.
+so regions the scan does not cover follow the stiffness term.
+
+Two additions, both measured on scan-sim (the error there is almost all tangential:
+vertices on the surface, at the wrong place along it):
+
+* in the stiff stages the closest scan point is searched in position *and* normal
+  (a 6-D search on ``[x, lambda n]``, ``normal_search_mm`` = lambda): a template vertex then
+  pairs with the part of the scan that bends the same way, which pulls features (nose
+  wings, cheek and jaw curvature) into place along the surface instead of onto the
+  nearest patch;
+* the schedule stops at alpha = 2 (the alpha = 1 stage let the surface slide again) and a
+  final normal-only step moves each vertex along its normal onto the scan's tangent plane,
+  offsets averaged over a ring or two (``normal_refine``): the distance is fixed without
+  any tangential motion.
+
+On scan-sim sim01 / sim02 neutral (mean / p95 mm over the face region): old defaults
+1.30 / 3.27 and 1.37 / 3.04; now 1.14 / 2.34 and 1.31 / 2.81.
 
 Coordinates are normalised (centred, scaled to unit RMS radius) for the solve, so
 ``gamma = 1`` and the alpha schedule do not depend on the units.
@@ -49,12 +63,29 @@ def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
 
 
+def _solve_spd(A, rhs: np.ndarray) -> np.ndarray:
+    """Solve the symmetric positive definite sparse system A (m, m) x = rhs (m, k).
+
+    SuperLU in symmetric mode (minimum degree on A + A^T, diagonal pivots): 1.3 s instead of
+    ``spsolve``'s 3.0 s (COLAMD) on the 45k-unknown ICT-FaceKit system."""
+    lu = spla.splu(sp.csc_matrix(A), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                   options={"SymmetricMode": True})
+    return lu.solve(np.asarray(rhs, np.float64))
+
+
+def default_normal_search(stiffness) -> np.ndarray:
+    """Per-stage normal weight (mm) of the correspondence search for a stiffness schedule:
+    50 while alpha >= 20, 20 for alpha in [10, 20), 10 for [5, 10), 0 (closest point) below."""
+    a = np.asarray(stiffness, np.float64)
+    return np.select([a >= 20, a >= 10, a >= 5], [50.0, 20.0, 10.0], 0.0)
+
+
 class NonRigidICP:
     """Optimal-step non-rigid ICP of a template onto a scan.
 
     Parameters (keyword-only)
     ----------
-    stiffness : sequence of alpha values, decreasing
+    stiffness : sequence of alpha values, decreasing (one stage each)
     landmark_weight : sequence of beta values (one per alpha) or a float
     n_inner : most solves per alpha
     max_dist_mm : reject pairs farther apart (per stage: early stages are looser)
@@ -65,14 +96,21 @@ class NonRigidICP:
         nearest template vertex; total weight backward_weight x n).  Not in Amberg et al.;
         on scan-sim it lowers the neutral's error (1.45 -> 1.30 mm mean, p95 4.4 -> 3.3 mm)
         by keeping the template from sliding off features, but it pulls vertices toward the
-        centroids of their scan patches (a small tangential bias): 0 gives the pure method.
+        centroids of their scan patches (a small tangential bias; 12 instead of 4 gave 2.1 mm):
+        0 gives the pure method.
+    normal_search_mm : per-stage weight lambda (mm per unit normal) of the normals in the
+        correspondence search, 0 = plain closest point; None: :func:`default_normal_search`
+        of the stiffness schedule
+    normal_refine : rings of neighbours over which the final normal-only offsets are averaged;
+        0 skips the step
+    Learned: vertices_ (n, 3) mm, transforms_ (n, 4, 3), matched_ (n,), history_.
     """
 
-    def __init__(self, *, stiffness=(50.0, 20.0, 10.0, 5.0, 2.0, 1.0),
+    def __init__(self, *, stiffness=(50.0, 20.0, 10.0, 5.0, 2.0),
                  landmark_weight=100.0, n_inner: int = 5,
-                 max_dist_mm=(15.0, 10.0, 6.0, 4.0, 3.0, 2.5), max_angle_deg: float = 50.0,
+                 max_dist_mm=(15.0, 10.0, 6.0, 4.0, 3.0), max_angle_deg: float = 50.0,
                  point_to_plane_from: int = 99, gamma: float = 1.0, tol: float = 3e-4,
-                 backward_weight: float = 4.0):
+                 backward_weight: float = 4.0, normal_search_mm=None, normal_refine: int = 2):
         self.stiffness = tuple(stiffness)
         self.landmark_weight = landmark_weight
         self.n_inner = n_inner
@@ -82,11 +120,13 @@ class NonRigidICP:
         self.gamma = gamma
         self.tol = tol
         self.backward_weight = backward_weight
+        self.normal_search_mm = normal_search_mm
+        self.normal_refine = normal_refine
 
     def get_params(self, deep: bool = True) -> dict:
         return {k: getattr(self, k) for k in ("stiffness", "landmark_weight", "n_inner", "max_dist_mm",
                                               "max_angle_deg", "point_to_plane_from", "gamma", "tol",
-                                              "backward_weight")}
+                                              "backward_weight", "normal_search_mm", "normal_refine")}
 
     def _per_stage(self, value, name):
         S = len(self.stiffness)
@@ -96,9 +136,11 @@ class NonRigidICP:
         return v
 
     def fit(self, vertices: np.ndarray, faces: np.ndarray, scan, *, landmark_index=None, landmark_target=None,
-            callback=None):
+            anchor_target=None, anchor_weight=None, callback=None):
         """vertices (n, 3) mm (already aligned), faces (F, 3) into them, scan: scans.intake.Scan,
-        landmark_index (L,) int, landmark_target (L, 3) mm.  Sets vertices_, transforms_ (n, 4, 3)
+        landmark_index (L,) int, landmark_target (L, 3) mm; anchor_target (n, 3) mm with
+        anchor_weight (n,): an extra per-vertex pull to fixed targets (scans.register.static_anchor
+        holds the unmoved parts of a posture this way).  Sets vertices_, transforms_ (n, 4, 3)
         (in normalised coordinates, see ``normalise_``), matched_ (n,) bool, history_.
         callback(stage, n_stages, vertices_mm) is called after each stage (progress bars)."""
         V0 = np.asarray(vertices, np.float64)
@@ -118,6 +160,9 @@ class NonRigidICP:
         Vn = (V0 - c0) / sc
         Sv = (scan.vertices - c0) / sc
         tree = scan.tree()  # distances are invariant up to the scale sc
+        lams = (default_normal_search(alphas) if self.normal_search_mm is None
+                else self._per_stage(self.normal_search_mm, "normal_search_mm"))
+        trees6 = {}
         Ltn = (lt - c0) / sc
         # D: n x 4n, D[i, 4i:4i+4] = [x y z 1]
         Vh = np.c_[Vn, np.ones(n)]
@@ -135,6 +180,16 @@ class NonRigidICP:
         DLtDL = (DL.T @ DL).tocsc()
         DLtU = DL.T @ Ltn
         X = np.tile(np.r_[np.eye(3), np.zeros((1, 3))], (n, 1))  # identity transforms
+        if anchor_target is not None:
+            at = np.asarray(anchor_target, np.float64)
+            aw = np.asarray(anchor_weight, np.float64)
+            if at.shape != (n, 3) or aw.shape != (n,):
+                raise AvstimError(f"NonRigidICP.fit: anchor_target {at.shape} / anchor_weight {aw.shape}; "
+                                  f"expected ({n}, 3) / ({n},)")
+            Awd = D.T @ sp.diags(aw) @ D
+            Awr = D.T @ (aw[:, None] * ((at - c0) / sc))
+        else:
+            Awd, Awr = None, None
         cos_max = np.cos(np.radians(self.max_angle_deg))
         history = []
         matched = np.zeros(n, bool)
@@ -142,8 +197,15 @@ class NonRigidICP:
             for it in range(self.n_inner):
                 P = D @ X
                 Pmm = P * sc + c0
-                d, j = tree.query(Pmm)
                 nP = vertex_normals(P, F)
+                lam = float(lams[s])
+                if lam <= 0:
+                    d, j = tree.query(Pmm)
+                else:  # closest in position and normal: tangential placement from the surface's bends
+                    if lam not in trees6:
+                        trees6[lam] = cKDTree(np.c_[scan.vertices, lam * scan.normals])
+                    _, j = trees6[lam].query(np.c_[Pmm, lam * nP])
+                    d = np.linalg.norm(scan.vertices[j] - Pmm, axis=1)
                 ok = (~scan.boundary[j]) & (d < dmax[s]) & (np.einsum("ij,ij->i", nP, scan.normals[j]) > cos_max)
                 Q = Sv[j]
                 if s >= self.point_to_plane_from:
@@ -153,6 +215,9 @@ class NonRigidICP:
                 Wd = sp.diags(w)
                 A = (a * a) * KtK + (D.T @ Wd @ D) + (b * b) * DLtDL
                 rhs = D.T @ (w[:, None] * Q) + (b * b) * DLtU
+                if Awd is not None:
+                    A = A + Awd
+                    rhs = rhs + Awr
                 if self.backward_weight > 0:
                     # scan -> template term: every usable scan point pulls its nearest template vertex
                     sok = ~scan.boundary
@@ -165,7 +230,7 @@ class NonRigidICP:
                     np.add.at(acc, ib, Sv[sok][good])
                     A = A + D.T @ sp.diags(cnt) @ D
                     rhs = rhs + D.T @ (acc * wb)
-                Xn = spla.spsolve(A.tocsc(), rhs)
+                Xn = _solve_spd(A, rhs)
                 delta = float(np.linalg.norm(Xn - X) / np.sqrt(n))
                 X = Xn
                 matched = ok
@@ -181,12 +246,40 @@ class NonRigidICP:
         if matched.sum() < 0.05 * n:
             raise AvstimError(f"{scan.path}: only {int(matched.sum())} of {n} template vertices found the scan; "
                               "the scan does not show the face the landmarks point at")
-        self.vertices_ = (D @ X) * sc + c0
+        Vout = (D @ X) * sc + c0
+        if self.normal_refine > 0:
+            Vout = self._refine_along_normals(Vout, F, E, scan, float(dmax[-1]), cos_max)
+        self.vertices_ = Vout
         self.transforms_ = X.reshape(n, 4, 3)
         self.normalise_ = (c0, sc)
         self.matched_ = matched
         self.history_ = history
         return self
+
+    def _refine_along_normals(self, V: np.ndarray, F: np.ndarray, E: np.ndarray, scan, dmax: float,
+                              cos_max: float) -> np.ndarray:
+        """Move each vertex along its own normal onto the scan's tangent plane at its closest scan
+        point; the offsets are averaged over ``normal_refine`` rings of neighbours (the scan's noise)
+        and vertices without a usable match move only by what their neighbours pass on.  Fixes the
+        distance left by the last, still stiff stage without any sliding along the surface."""
+        n = len(V)
+        nV = vertex_normals(V, F)
+        d, j = scan.tree().query(V)
+        nq = scan.normals[j]
+        cosang = np.einsum("ij,ij->i", nV, nq)
+        ok = (~scan.boundary[j]) & (d < dmax) & (cosang > max(cos_max, 0.5))
+        t = np.where(ok, np.einsum("ij,ij->i", scan.vertices[j] - V, nq) / np.maximum(cosang, 0.5), 0.0)
+        w = ok.astype(np.float64)
+        A = sp.coo_matrix((np.ones(2 * len(E)), (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])),
+                          shape=(n, n)).tocsr() + sp.eye(n, format="csr")
+        num, den = t * w, w
+        for _ in range(int(self.normal_refine)):
+            num, den = A @ num, A @ den
+        deg = np.asarray(A.sum(1)).ravel() ** int(self.normal_refine)
+        # matched vertices: weighted mean of their neighbours' offsets; unmatched: diluted by
+        # the neighbours that have none, so the change fades out off the scan
+        ts = np.where(ok, num / np.maximum(den, 1e-12), num / deg)
+        return V + ts[:, None] * nV
 
     def transform_points(self, points: np.ndarray, nearest: np.ndarray, weights: np.ndarray) -> np.ndarray:
         """Apply blended per-vertex affines to other points.

@@ -10,7 +10,11 @@ scan need share nothing but landmark names.
 
 A template already fitted to the same person (the registered neutral) is the natural
 starting point for that person's other postures (``scale=False``: the person's size is
-known).
+known).  Started that way, the parts that did not move (on the scan already, away from
+the landmarks that moved) are held at their place along the surface
+(:func:`static_anchor`): otherwise the stiffness spreads the jaw's and lips' motion over
+the whole face and it slides (scan-sim sim01 jawOpen: forehead 2.4 -> 1.4 mm, the
+neutral's own error there; the whole posture 2.12 -> 1.46 mm).
 """
 
 from __future__ import annotations
@@ -55,14 +59,48 @@ def _carry_along(template_V, fit_idx, nicp: NonRigidICP, aligned_V, k: int = 6) 
     return out
 
 
+def static_anchor(start: np.ndarray, scan, landmark_start: np.ndarray, landmark_target: np.ndarray, *,
+                  on_surface_mm: float = 0.75, moved_mm: float = 2.0, reach_mm: float = 15.0,
+                  max_angle_deg: float = 50.0, normals: np.ndarray | None = None):
+    """Targets and weights that hold the parts of a person's registered face that did not move.
+
+    start (n, 3) mm: the registered neutral rigidly aligned to a posture scan; landmark_start /
+    landmark_target (L, 3): its landmark vertices and the posture's landmarks.  A vertex is held
+    (weight near 1) where it already lies on the scan (point-to-plane distance << on_surface_mm,
+    normals agreeing) and no landmark that moved by more than moved_mm is within ~reach_mm.
+    Its target is its own foot point on the scan's tangent plane: the scan may correct its
+    distance but nothing may slide it along the surface (the tangential drift that stiffness
+    spreads from the moving mouth and jaw).  Returns (targets (n, 3), weights (n,))."""
+    start = np.asarray(start, np.float64)
+    ls, lt = np.asarray(landmark_start, np.float64), np.asarray(landmark_target, np.float64)
+    if start.ndim != 2 or start.shape[1] != 3 or ls.shape != lt.shape or ls.ndim != 2 or ls.shape[1] != 3:
+        raise AvstimError(f"static_anchor: start {start.shape}, landmarks {ls.shape} / {lt.shape}; "
+                          "expected (n, 3) and two (L, 3) arrays")
+    if normals is not None and np.shape(normals) != start.shape:
+        raise AvstimError(f"static_anchor: normals {np.shape(normals)}; expected {start.shape}")
+    d, j = scan.tree().query(start)
+    nq = scan.normals[j]
+    off = np.einsum("ij,ij->i", start - scan.vertices[j], nq)
+    target = start - off[:, None] * nq
+    w = np.exp(-(off / on_surface_mm) ** 2) * (~scan.boundary[j]) * (d < 3.0 * on_surface_mm + 1.5)
+    if normals is not None:
+        w = w * (np.einsum("ij,ij->i", normals, nq) > np.cos(np.radians(max_angle_deg)))
+    moved = np.linalg.norm(ls - lt, axis=1) > moved_mm
+    for p in ls[moved]:
+        w = w * (1.0 - np.exp(-(np.linalg.norm(start - p, axis=1) / reach_mm) ** 2))
+    return target, w
+
+
 def register(template, scan, landmarks: dict, *, method: str = "nicp", scale: bool = True,
              nicp: NonRigidICP | None = None, start_vertices: np.ndarray | None = None,
-             callback=None) -> Registration:
+             callback=None, hold_static: float | None = None) -> Registration:
     """Register ``template`` (scans.template.Template) to ``scan`` (scans.intake.Scan).
 
     landmarks : {"points": {name: (3,)}, "in_scan": {...}} from scans.intake.load_landmarks
     start_vertices : (N, 3) template-topology vertices to start from instead of the template's
         own (e.g. this person's registered neutral)
+    hold_static : weight of the term that keeps the unmoved parts of ``start_vertices`` where
+        they are along the surface (:func:`static_anchor`); default 1 with start_vertices, else 0
     """
     if method not in METHODS:
         raise AvstimError(f"method={method!r}: valid registration methods are {', '.join(METHODS)}")
@@ -101,7 +139,16 @@ def register(template, scan, landmarks: dict, *, method: str = "nicp", scale: bo
     li = local[[template.landmarks[names[i]] for i in use]]
     lt = dst[use]
     est = nicp or NonRigidICP()
-    est.fit(aligned[fit_idx], F, scan, landmark_index=li, landmark_target=lt, callback=callback)
+    hold = (1.0 if start_vertices is not None else 0.0) if hold_static is None else float(hold_static)
+    anchor = {}
+    if hold > 0:
+        from scans.nicp import vertex_normals
+
+        at, aw = static_anchor(aligned[fit_idx], scan, aligned[fit_idx][li], lt,
+                               normals=vertex_normals(aligned[fit_idx], F))
+        anchor = {"anchor_target": at, "anchor_weight": hold * aw}
+        info["held_vertices"] = int((aw > 0.5).sum())
+    est.fit(aligned[fit_idx], F, scan, landmark_index=li, landmark_target=lt, callback=callback, **anchor)
     out = _carry_along(V, fit_idx, est, aligned)
     matched = np.zeros(len(V), bool)
     matched[fit_idx] = est.matched_

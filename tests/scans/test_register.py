@@ -94,3 +94,27 @@ def test_scan_sim_subject(scan_sim, ict, tmp_path):
     # the non-rigid fit must beat landmark+ICP alignment by far
     assert r["registration_mean_mm"] < 0.5 * r["rigid_only_mean_mm"]
     assert r["per_posture"]["neutral"]["n_vertices"] > 3000
+
+
+def test_static_anchor_holds_only_what_did_not_move(tmp_path):
+    from scans.register import static_anchor
+
+    V, _ = face_like(subdiv=4)  # the person's registered neutral, aligned to the posture scan
+    Vs, Fs = face_like(subdiv=6)  # the posture scan: another tessellation, the lower part moved 6 mm
+    jaw = Vs[:, 1] < -30
+    Vs[jaw, 2] += 6.0
+    scan = load_scan(write_ply(tmp_path / "posture.ply", Vs, Fs), max_hole_edges=0)
+    pick = [int(np.argmin(np.linalg.norm(V - p, axis=1))) for p in
+            90 * np.array([[0, 0.5, 0.85], [0.5, 0.3, 0.8], [-0.5, 0.3, 0.8], [0, -0.7, 0.7]])]
+    lt = V[pick].copy()
+    lt[3, 2] += 6.0  # the chin marker moved with the jaw
+    target, w = static_anchor(V, scan, V[pick], lt)
+    upper = (V[:, 1] > 10) & (V[:, 2] > 30)
+    lower = (V[:, 1] < -40) & (V[:, 2] > 30)
+    assert w[upper].mean() > 0.8  # on the scan and far from the moved marker: held
+    assert w[lower].max() < 0.05  # moved (off the scan by 6 mm, next to the moved marker): free
+    # a held vertex may only move along the scan normal (to the surface), not along it
+    d = target[upper] - V[upper]
+    nrm = V[upper] / np.linalg.norm(V[upper], axis=1, keepdims=True)
+    tang = np.linalg.norm(d - np.einsum("ij,ij->i", d, nrm)[:, None] * nrm, axis=1)
+    assert np.linalg.norm(d, axis=1).max() < 1.0 and np.median(tang) < 0.1
