@@ -258,27 +258,34 @@ class DisplayProfile:
             self._thresholds[key] = (base.astype(np.int32), nxt, inside > 1)
         return self._thresholds[key]
 
-    def codes(self, x: np.ndarray, bits: int) -> tuple[np.ndarray, float]:
-        """(H, W, 3) white-relative linear RGB -> (integer code values, clipped fraction);
-        exactly ``rint(encode(x)[0] * (2**bits - 1))`` (NaN -> 0), found in the decision
-        levels of :meth:`thresholds` (a table lookup, plus a binary search in dense cells)."""
-        x = np.asarray(x, dtype=np.float64)
+    def codes(self, x: np.ndarray, bits: int, *, scale: float = 1.0) -> tuple[np.ndarray, float]:
+        """(H, W, 3) white-relative linear RGB (times ``scale``) -> (integer code values,
+        clipped fraction); exactly ``rint(encode(x * scale)[0] * (2**bits - 1))`` (NaN -> 0),
+        found in the decision levels of :meth:`thresholds` (a table lookup, plus a binary
+        search in dense cells)."""
+        x = np.asarray(x)
         if x.ndim < 1 or x.shape[-1] != 3:
             raise AvstimError(f"display encoding: frame has shape {x.shape}; expected (..., 3)")
-        clipped = float(np.mean((x[..., 0] > 1.0) | (x[..., 1] > 1.0) | (x[..., 2] > 1.0)))
         thr = self.thresholds(bits)
         base, nxt, dense = self._lookup(bits)
         n = self._GRID
-        flat = np.clip(np.nan_to_num(x.reshape(-1, 3), nan=0.0), 0.0, 1.0)
-        out = np.empty(flat.shape, dtype=np.uint8 if bits <= 8 else np.uint16)
-        for g in range(3):
-            v = np.ascontiguousarray(flat[:, g])
-            idx = np.minimum((v * n).astype(np.int32), n - 1)
-            c = base[g][idx] + (v >= nxt[g][idx])
-            slow = np.flatnonzero(dense[g][idx])
-            if slow.size:
-                c[slow] = np.searchsorted(thr[g], v[slow], side="right")
-            out[:, g] = c
+        v = np.multiply(x.reshape(-1, 3).T, float(scale), dtype=np.float64)  # (3, P), channel-major
+        peak = np.maximum(np.maximum(v[0], v[1]), v[2])
+        clipped = float(np.count_nonzero(peak > 1.0)) / max(1, v.shape[1])
+        np.fmax(v, 0.0, out=v)  # NaN -> 0
+        np.fmin(v, 1.0, out=v)
+        cell = (v * n).astype(np.int32)
+        np.minimum(cell, n - 1, out=cell)
+        cell += (np.arange(3, dtype=np.int32) * n)[:, None]
+        c = base.ravel()[cell]
+        c += v >= nxt.ravel()[cell]
+        slow = dense.ravel()[cell]
+        if slow.any():
+            for g in range(3):
+                k = np.flatnonzero(slow[g])
+                if k.size:
+                    c[g, k] = np.searchsorted(thr[g], v[g, k], side="right")
+        out = c.T.astype(np.uint8 if bits <= 8 else np.uint16)
         return out.reshape(x.shape), clipped
 
 
@@ -446,4 +453,4 @@ def to_display(rgb: np.ndarray, *, white: float, display="srgb", bits: int = 8):
     if not (np.isfinite(white) and white > 0):
         raise AvstimError(f"reference white {white!r} must be a positive number")
     prof = display_profile(display)
-    return prof.codes(np.asarray(rgb, dtype=np.float64) * (1.0 / float(white)), bits)
+    return prof.codes(rgb, bits, scale=1.0 / float(white))

@@ -8,7 +8,7 @@ BT.709 matrix and limited ("tv") range, the RGB archive the RGB matrix tag and f
 
 Presets: ``archive`` (FFV1 level 3 on RGB planes + FLAC in Matroska; lossless, so
 :func:`verify` checks every decoded frame bit for bit against the frames it was made
-from), ``playback`` (H.264 yuv420p CRF 16, constant frame rate + FLAC in MP4), ``prores``
+from), ``playback`` (H.264 yuv420p CRF 15, x264 preset faster, constant frame rate + FLAC in MP4), ``prores``
 (ProRes 4444, 10-bit 4:4:4 + 16-bit PCM in QuickTime).
 """
 
@@ -56,8 +56,12 @@ PRESETS = {
     # H.264 yuv420p, BT.709 tags, constant frame rate; lossless FLAC audio (exact duration).
     # no-mbtree: x264's macroblock-tree rate control gave different bytes for the same frames
     # (5 of 16 encodes differed, even with threads=1); without it the encode is repeatable.
+    # x264 preset "faster" at CRF 15: on the demo's 100 frames (320x240, 16 spp, one thread)
+    # 8.0 ms/frame, PSNR 38.09 dB, 1.68 MB, against "medium" CRF 16: 16.2 ms, 38.39 dB, 1.62 MB
+    # ("fast" CRF 16: 10.3 ms, 38.07 dB); measured 2026-12-16.  The encode is part of the
+    # frame loop's time outside mi.render.
     "playback": VideoPreset("playback", "mp4", "libx264", {8: "yuv420p", 10: "yuv420p", 16: "yuv420p"},
-                            {"crf": "16", "preset": "medium", "x264-params": "force-cfr=1:no-mbtree=1"}, "flac"),
+                            {"crf": "15", "preset": "faster", "x264-params": "force-cfr=1:no-mbtree=1"}, "flac"),
     # ProRes 4444 (prores_ks profile 4, 10-bit 4:4:4) + 16-bit PCM in QuickTime.
     "prores": VideoPreset("prores", "mov", "prores_ks", {8: "yuv444p10le", 10: "yuv444p10le", 16: "yuv444p10le"},
                           {"vendor": "apl0", "bits_per_mb": "8000"}, "pcm_s16le", extra={"profile": 4}),

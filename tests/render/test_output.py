@@ -80,6 +80,10 @@ def test_fast_codes_equal_the_transfer_function_rounded(spec, bits, lut_file):
     assert got.dtype == (np.uint8 if bits == 8 else np.uint16)
     assert np.array_equal(got, want)
     assert clipped == pytest.approx(np.mean((x > 1).any(-1)))
+    # float32 frames scaled by 1 / white, as to_display does
+    x32 = (x * 1.7).astype(np.float32)
+    want32 = np.rint(prof.encode(x32.astype(np.float64) * (1.0 / 1.7))[0] * top)
+    assert np.array_equal(to_display(x32, white=1.7, display=prof, bits=bits)[0], want32)
     # NaN is black (colour's LUT interpolation leaves NaN undefined, so it is not compared)
     assert np.array_equal(prof.codes(np.array([[[np.nan, 0.5, np.nan]]]), bits)[0][0, 0, [0, 2]], [0, 0])
 
