@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import sys
 from pathlib import Path
 
@@ -42,15 +41,6 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def _report_verify(path: Path, sidecar: dict) -> None:
-    from render.video import verify
-
-    problems, _ = verify(path, audio_samples=sidecar["audio_samples"], sample_rate=sidecar["audio_sample_rate"],
-                         fps=sidecar["fps"])
-    if problems:
-        raise AvstimError(f"{path}: the written stimulus fails verification: {problems[0]}")
-
-
 # ---------------------------------------------------------------------------- render
 def cmd_render(args) -> int:
     if args.target == "calibration":
@@ -77,8 +67,6 @@ def cmd_render(args) -> int:
 
 
 def cmd_calibration(args) -> int:
-    import tempfile
-
     from render import calibration
 
     variant = args.variant or "spectral"
@@ -97,14 +85,9 @@ def cmd_calibration(args) -> int:
         print(f"({rep['rgb_variant']['variant']}: mean dE2000 {rep['rgb_variant']['mean_de2000']:.3f}, "
               f"max {rep['rgb_variant']['max_de2000']:.3f})")
     if args.json:
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=path.parent)
-        with os.fdopen(fd, "w") as f:
-            json.dump(rep, f, indent=1)
-        from render.output import publish
+        from render.atomic import write_text
 
-        publish(tmp, path)
+        write_text(args.json, json.dumps(rep, indent=1))
     return 0
 
 

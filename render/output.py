@@ -28,12 +28,12 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from render.atomic import atomic_path
 from render.errors import AvstimError
 
 # Rec. ITU-R BT.709 / sRGB primaries and D65 white (Mitsuba's *_rgb working space)
@@ -102,14 +102,8 @@ def write_exr(path: Path, rgb: np.ndarray, *, frame: int, fps: float, inputs_sha
               "avstim_time_s": f"{frame / fps:.9f}", "avstim_fps": f"{fps:.9g}",
               "avstim_inputs_sha256": inputs_sha256}
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".exr", dir=path.parent)
-    os.close(fd)
-    try:
-        OpenEXR.File(header, {"RGB": rgb}).write(tmp)
-        publish(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp:
+        OpenEXR.File(header, {"RGB": rgb}).write(str(tmp))
     return path
 
 

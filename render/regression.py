@@ -26,9 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -181,12 +179,9 @@ def update_references(cases=None, ref_dir: Path = REF_DIR, *, progress: bool = T
         write_exr(ref_dir / f"{case}.exr", ref, frame=0, fps=1.0, inputs_sha256=f"regression-{case}")
         out[case] = entry
         log.info("reference %s: %s", case, entry)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=ref_dir)
-    with os.fdopen(fd, "w") as f:
-        json.dump(out, f, indent=1)
-    from render.output import publish
+    from render.atomic import write_text
 
-    publish(tmp, tol_path)
+    write_text(tol_path, json.dumps(out, indent=1))
     return out
 
 

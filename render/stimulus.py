@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from render import backend
-from render.atomic import sha256_file
+from render.atomic import sha256_file, write_text
 from render.errors import AvstimError
 from render.frames import FaceRenderer, frame_seed
 from render.output import display_profile, publish, to_display, write_exr
@@ -172,10 +172,7 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
     }
     if extra_meta:
         sidecar.update(extra_meta)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=out_dir)
-    with os.fdopen(fd, "w") as f:
-        json.dump(sidecar, f, indent=1, default=str)
-    publish(tmp, sidecar_path)
+    write_text(sidecar_path, json.dumps(sidecar, indent=1, default=str))
     log.info("wrote %s (%d frames) in %.1f s", video_path, n_frames, time.time() - t_start)
     return sidecar
 

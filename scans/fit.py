@@ -11,12 +11,11 @@ registered neutral's frame, ``faces`` (F, 3), ``face_part`` (F,), ``part_names``
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from render.atomic import save_npz
 from render.errors import AvstimError
 from scans.basis import build_face_model
 from scans.evaluate import postures_in_neutral_frame, register_subject
@@ -35,20 +34,12 @@ def fit_subject(template, folder, out, *, postures=None, nicp_factory=None, prog
             "registration": {n: {k: v for k, v in regs[n]["registration"].info.items() if k != "landmark_surface_mm"}
                              for n in names}}
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=out.parent)
-    os.close(fd)
     extra = {} if template.uv is None else {"uv": template.uv.astype(np.float32)}
-    try:
-        np.savez_compressed(tmp, format=np.array(REG_FORMAT), postures=np.array(names), vertices=V.astype(np.float32),
-                            faces=template.faces[keep].astype(np.int32), face_part=template.face_part[keep].astype(np.int8),
-                            part_names=np.array(template.part_names), landmark_names=np.array(template.landmark_names),
-                            landmark_vertex=template.landmark_index.astype(np.int32),
-                            provenance=np.array(json.dumps(prov, default=float)), **extra)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    save_npz(out, dict(format=np.array(REG_FORMAT), postures=np.array(names), vertices=V.astype(np.float32),
+                       faces=template.faces[keep].astype(np.int32), face_part=template.face_part[keep].astype(np.int8),
+                       part_names=np.array(template.part_names), landmark_names=np.array(template.landmark_names),
+                       landmark_vertex=template.landmark_index.astype(np.int32),
+                       provenance=np.array(json.dumps(prov, default=float)), **extra), compressed=True)
     return out
 
 

@@ -6,12 +6,11 @@ Needs matplotlib (not a project dependency): :func:`plot_runs` raises
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from render.atomic import atomic_path
 from render.errors import AvstimError
 
 
@@ -61,14 +60,10 @@ def plot_runs(runs: dict, out_dir: Path, *, fps: float, n_pcs: int = 3) -> list[
             fig.suptitle(f"{uid}, {m}: measured (black), estimated (red), resets (blue)", fontsize=9)
             fig.tight_layout()
             path = out_dir / f"emg_{uid}_{m}.png"
-            fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".png", dir=out_dir)
-            os.close(fd)
             try:
-                fig.savefig(tmp, dpi=90)
-                os.chmod(tmp, 0o644)
-                os.replace(tmp, path)
+                with atomic_path(path) as tmp:
+                    fig.savefig(tmp, dpi=90, format="png")
             finally:
-                Path(tmp).unlink(missing_ok=True)
                 plt.close(fig)
             paths.append(path)
     return paths

@@ -22,7 +22,6 @@ import json
 import logging
 import math
 import os
-import tempfile
 import time
 import uuid
 import warnings
@@ -39,15 +38,9 @@ SUMMARY_KEYS = ("stimuli", "rendered_frames", "skipped_frames", "retried", "fail
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=path.suffix, dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    from render.atomic import write_bytes
+
+    write_bytes(path, text.encode("utf-8"))  # bytes: no newline translation (CSV keeps its \r\n)
 
 
 def write_summary(path, summary: dict) -> None:

@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -112,11 +111,9 @@ def read_exr(path: Path) -> np.ndarray:
 
 
 def _atomic_json(path: Path, obj: dict) -> str:
-    text = json.dumps(obj, indent=1, sort_keys=True, default=str) + "\n"
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=path.parent)
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    from render.atomic import write_bytes
+
+    write_bytes(path, (json.dumps(obj, indent=1, sort_keys=True, default=str) + "\n").encode("utf-8"))
     return _sha256(path)
 
 
