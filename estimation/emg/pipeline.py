@@ -72,7 +72,8 @@ def track_from_recording(rec, *, fps: float | None = None, method: str | None = 
         raise AvstimError(f"{rec.source}: the EMG model produced NaN/inf; retrain the EMG models")
     return FaceTrack(fps=out_fps, face_pcs=pcs, head_pose=np.zeros((pcs.shape[0], 6)), pca_mean=pca.mean_,
                      pca_basis=pca.components_, marker_names=tuple(meta["marker_names"]),
-                     source=f"{rec.source}; emg={method}; head=none (EMG gives no head pose)")
+                     source=f"{rec.source}; emg={method}; head=none (EMG gives no head pose)",
+                     meta={"emg_method": method})
 
 
 def track_from_emg(path, *, fps: float | None = None, method: str | None = None, models_dir=None) -> FaceTrack:

@@ -157,7 +157,7 @@ def _excerpt_track(track, path, st: Stimulus, fps: float, n: int, fix: str):
                           f"frames {f}..{f + n - 1}; {fix}")
     return FaceTrack(fps=track.fps, face_pcs=track.face_pcs[f:f + n], head_pose=track.head_pose[f:f + n],
                      pca_mean=track.pca_mean, pca_basis=track.pca_basis, marker_names=track.marker_names,
-                     source=track.source, rest=track.rest)
+                     source=track.source, rest=track.rest, meta=dict(track.meta))
 
 
 def _interp_nan(a: np.ndarray) -> np.ndarray:
@@ -228,8 +228,7 @@ def _motion_desc(job: Job, u: _Utterance, methods: dict) -> str:
                 f"head={methods['head_method'] or 'default'}")
     if st.motion == "measured":
         return f"measured track {os.path.relpath(st.track, job.root)}"
-    m = re.search(r"emg=([\w.-]+)", str(u.track.source or ""))
-    return f"EMG {os.path.relpath(st.emg, job.root)}: emg={m.group(1) if m else '?'}"
+    return f"EMG {os.path.relpath(st.emg, job.root)}: emg={u.track.meta.get('emg_method', '?')}"
 
 
 def build(job: Job, *, face=None) -> Plan:

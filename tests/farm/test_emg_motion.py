@@ -50,7 +50,9 @@ def test_emg_motion_stimulus_renders_verified_and_moves(tmp_path, arctic, cluste
     problems, facts = verify(video)
     assert problems == [], problems
     side = json.loads((tmp_path / "out" / "stimuli" / "emg.json").read_text())
-    assert "emg=" in json.dumps(side), "the sidecar should name the EMG motion source"
+    from estimation.emg.methods import DEFAULT_EMG_METHOD
+
+    assert side["motion"] == f"EMG rec_emg.npz: emg={DEFAULT_EMG_METHOD}", side["motion"]
     # the EMG drove the face: consecutive frames are not all the same image
     from render.output import read_exr
 
