@@ -156,7 +156,7 @@ class DisplayProfile:
     _lut_inv: object = None
     _L_max: np.ndarray | None = None  # per gun white luminance for gamma/lut
     _L_min: np.ndarray | None = None  # per gun black luminance for lut
-    _thresholds: dict = field(default_factory=dict, repr=False, compare=False)  # cached decision levels
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)  # ('levels'|'grid', bits) -> tables
 
     @property
     def transfer(self) -> str:
@@ -210,7 +210,6 @@ class DisplayProfile:
         np.nan_to_num(v, copy=False, nan=0.0)
         return np.clip(v, 0.0, 1.0, out=v), clipped
 
-
     def thresholds(self, bits: int) -> np.ndarray:
         """(3, 2**bits - 1) per-gun decision levels: the smallest white-relative linear value
         whose code ``rint(encode(x) * top)`` is at least c + 1, for c = 0 .. top - 1.
@@ -218,7 +217,7 @@ class DisplayProfile:
         Found once per bit depth by bisection on :meth:`encode` itself (to adjacent floats),
         so :meth:`codes` (a ``searchsorted`` in these levels) gives exactly the codes of the
         colour-science transfer function, at a fraction of its cost per frame."""
-        if bits not in self._thresholds:
+        if ("levels", bits) not in self._cache:
             top = (1 << bits) - 1
             want = np.arange(1, top + 1, dtype=np.float64)[:, None]
             lo, hi = np.zeros((top, 3)), np.ones((top, 3))
@@ -231,8 +230,8 @@ class DisplayProfile:
                 up = np.rint(v[0] * top) >= want
                 hi = np.where(active & up, mid, hi)
                 lo = np.where(active & ~up, mid, lo)
-            self._thresholds[bits] = np.ascontiguousarray(hi.T)
-        return self._thresholds[bits]
+            self._cache[("levels", bits)] = np.ascontiguousarray(hi.T)
+        return self._cache[("levels", bits)]
 
     _GRID = 1 << 16  # cells of the code lookup over [0, 1]
 
@@ -241,7 +240,7 @@ class DisplayProfile:
         the first decision level above it, and whether the cell holds more than one level
         (such dense cells, e.g. near black on a pure power law, take the exact search)."""
         key = ("grid", bits)
-        if key not in self._thresholds:
+        if key not in self._cache:
             thr, n = self.thresholds(bits), self._GRID
             start = np.arange(n, dtype=np.float64) / n
             stop = np.arange(1, n + 1, dtype=np.float64) / n
@@ -249,8 +248,8 @@ class DisplayProfile:
             inside = np.stack([np.searchsorted(thr[g], stop, side="left") for g in range(3)]) - base
             padded = np.concatenate([thr, np.full((3, 1), np.inf)], axis=1)
             nxt = np.take_along_axis(padded, base, axis=1)
-            self._thresholds[key] = (base.astype(np.int32), nxt, inside > 1)
-        return self._thresholds[key]
+            self._cache[key] = (base.astype(np.int32), nxt, inside > 1)
+        return self._cache[key]
 
     def codes(self, x: np.ndarray, bits: int, *, scale: float = 1.0) -> tuple[np.ndarray, float]:
         """(H, W, 3) white-relative linear RGB (times ``scale``) -> (integer code values,

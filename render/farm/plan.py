@@ -54,7 +54,7 @@ class Unit:
     weights: np.ndarray  # (T, K)
     poses: np.ndarray  # (T, 6)
     inputs_sha256: str = ""
-    motion_source: str = ""  # where the face motion came from (the track's ``source``)
+    motion_source: str = ""  # where the face motion came from, job-relative (:func:`_motion_desc`)
 
     @property
     def n_frames(self) -> int:
