@@ -64,12 +64,39 @@ def face_textures(face: FaceModel, base_dir=None) -> tuple[np.ndarray | None, di
     return uv, tex
 
 
+def split_uv_seams(tris: np.ndarray, corner_uv: np.ndarray):
+    """Mesh vertices for per-corner texture coordinates.
+
+    tris : (F, 3) int vertex indices; corner_uv : (F, 3, 2) float per-corner UVs.
+    Returns (vidx (V',) original vertex of each mesh vertex, local_tris (F, 3) into it,
+    uv (V', 2)): one mesh vertex per distinct (vertex, uv) pair, ordered by vertex and
+    then uv, so a model without seams gets exactly ``np.unique(tris)``'s vertices.
+    """
+    tris = np.asarray(tris, dtype=np.int64)
+    corner_uv = np.asarray(corner_uv, dtype=np.float64)
+    if corner_uv.shape != tris.shape + (2,):
+        raise AvstimError(f"face model: field 'face_uv' has shape {corner_uv.shape}; expected {tris.shape + (2,)}")
+    key = np.c_[tris.reshape(-1, 1).astype(np.float64), corner_uv.reshape(-1, 2)]
+    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    return uniq[:, 0].astype(np.int64), inv.reshape(tris.shape), uniq[:, 1:]
+
+
+def _normals(vertices: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """(N, 3) area-weighted unit vertex normals of the triangles ``tris`` (zero elsewhere)."""
+    V = np.asarray(vertices, dtype=np.float64)
+    fn = np.cross(V[tris[:, 1]] - V[tris[:, 0]], V[tris[:, 2]] - V[tris[:, 0]])
+    idx = tris.ravel()
+    n = np.stack([np.bincount(idx, np.repeat(fn[:, k], 3), minlength=len(V)) for k in range(3)], axis=1)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
 class FaceRenderer:
     """Renders a face model in a scene preset; the scene is loaded once.
 
     Parameters
     ----------
-    face : FaceModel   (optional ``uv`` (N, 2) and ``textures`` are used when present)
+    face : FaceModel   (optional ``uv`` (N, 2) or ``face_uv`` (F, 3, 2) per-corner UVs, and
+                       ``textures``, are used when present)
     scene : dict       a spec from :func:`scenes.presets.get`
     materials : dict   per-job options: ``{"skin": "surface" | "subsurface"}``
     base_dir : folder that relative texture paths are resolved against
@@ -84,8 +111,10 @@ class FaceRenderer:
         self.face = face
         self.spec = scene
         uv, textures = face_textures(face, base_dir)
+        corner_uv = getattr(face, "face_uv", None)
         # material dicts first: a missing texture fails before anything is loaded
-        part_bsdfs = {part: mats.for_part(part, mode=skin_mode, textures=textures, has_uv=uv is not None)
+        has_uv = uv is not None or corner_uv is not None
+        part_bsdfs = {part: mats.for_part(part, mode=skin_mode, textures=textures, has_uv=has_uv)
                       if part == "skin" else mats.for_part(part) for part in face.part_names}
         self.material_summary = {"skin": skin_mode, "skin_source": "textures" if textures.get("albedo") else
                                  f"measured reflectance {mats.SKIN_SPECTRUM[1]!r} "
@@ -98,12 +127,21 @@ class FaceRenderer:
         self._parts = []
         shapes = {}
         for pid, part in enumerate(face.part_names):
-            tris = face.faces[face.face_part == pid]
+            sel = face.face_part == pid
+            tris = face.faces[sel]
             if len(tris) == 0:
                 continue
-            vidx = np.unique(tris)
-            local = np.full(len(face.vertices), -1, dtype=np.int64)
-            local[vidx] = np.arange(len(vidx))
+            seam_tris = None
+            if corner_uv is not None:  # per-corner UVs: one mesh vertex per (vertex, uv) pair
+                vidx, local_tris, part_uv = split_uv_seams(tris, corner_uv[sel])
+                if len(vidx) > len(np.unique(tris)):
+                    seam_tris = tris  # normals then come from the unsplit part (no shading crease at seams)
+            else:
+                vidx = np.unique(tris)
+                local = np.full(len(face.vertices), -1, dtype=np.int64)
+                local[vidx] = np.arange(len(vidx))
+                local_tris = local[tris]
+                part_uv = uv[vidx] if uv is not None else None
             props = mi.Properties()
             try:
                 props["bsdf"] = mi.load_dict(part_bsdfs[part])
@@ -112,22 +150,24 @@ class FaceRenderer:
                                   f"({str(exc).splitlines()[-1][:200]})") from None
             if part == "skin" and skin_mode == "subsurface":
                 props["interior"] = mi.load_dict(mats.skin_medium())
-            has_uv = uv is not None
+            has_uv = part_uv is not None
             mesh = mi.Mesh(f"face_{part}", len(vidx), len(tris), props=props,
                            has_vertex_normals=True, has_vertex_texcoords=has_uv)
             mp = mi.traverse(mesh)
             mp["vertex_positions"] = mi.Float(face.vertices[vidx].ravel().astype(np.float32))
-            mp["faces"] = mi.UInt32(local[tris].ravel().astype(np.uint32))
+            mp["faces"] = mi.UInt32(local_tris.ravel().astype(np.uint32))
             if has_uv:
-                mp["vertex_texcoords"] = mi.Float(uv[vidx].ravel().astype(np.float32))
+                mp["vertex_texcoords"] = mi.Float(part_uv.ravel().astype(np.float32))
+            if seam_tris is not None:
+                mp["vertex_normals"] = mi.Float(_normals(face.vertices, seam_tris)[vidx].ravel().astype(np.float32))
             mp.update()
             shapes[f"face_{part}"] = mesh
-            self._parts.append((f"face_{part}", vidx))
+            self._parts.append((f"face_{part}", vidx, seam_tris))
         d = presets.mitsuba_dict(scene, shapes, mi=mi)
         d["integrator"] = mats.integrator_for(skin_mode, scene["max_depth"])
         self.scene = presets.load_scene(d, mi=mi)
         self.params = mi.traverse(self.scene)
-        self._keys = [f"{name}.vertex_positions" for name, _ in self._parts]
+        self._keys = [f"{name}.vertex_positions" for name, _, _ in self._parts]
         self.spp = int(scene["spp"])
 
     def posed_vertices(self, weights: np.ndarray, pose: np.ndarray | None = None) -> np.ndarray:
@@ -140,8 +180,11 @@ class FaceRenderer:
 
     def set_vertices(self, vertices: np.ndarray) -> None:
         mi = self._mi
-        for key, (_, vidx) in zip(self._keys, self._parts):
+        for key, (name, vidx, seam_tris) in zip(self._keys, self._parts):
             self.params[key] = mi.Float(vertices[vidx].ravel().astype(np.float32))
+            if seam_tris is not None:
+                self.params[f"{name}.vertex_normals"] = mi.Float(
+                    _normals(vertices, seam_tris)[vidx].ravel().astype(np.float32))
         self.params.update()
 
     def render(self, vertices: np.ndarray, seed: int) -> np.ndarray:

@@ -64,6 +64,7 @@ class FaceModel:
     provenance: dict = field(default_factory=dict)
     uv: np.ndarray | None = None  # optional (N, 2) texture coordinates, v = 0 at the image's top row
     texture: str | None = None  # optional path of the albedo image (sRGB) the uv index into
+    face_uv: np.ndarray | None = None  # optional (F, 3, 2) per-corner texture coordinates (UV seams kept), image-top
 
     def __post_init__(self) -> None:
         self.vertices = np.asarray(self.vertices, dtype=np.float64)
@@ -78,6 +79,8 @@ class FaceModel:
         self.marker_names = tuple(map(str, self.marker_names))
         if self.uv is not None:
             self.uv = np.asarray(self.uv, dtype=np.float64)
+        if self.face_uv is not None:
+            self.face_uv = np.asarray(self.face_uv, dtype=np.float64)
         self.validate()
 
     def validate(self, where: str = "face model") -> None:
@@ -104,6 +107,10 @@ class FaceModel:
             raise AvstimError(f"{where}: field 'weight_limit' has shape {self.weight_limit.shape}; expected ({K},)")
         if self.uv is not None and self.uv.shape != (N, 2):
             raise AvstimError(f"{where}: field 'uv' has shape {self.uv.shape}; expected ({N}, 2)")
+        if self.face_uv is not None and (self.face_uv.shape != (self.faces.shape[0], 3, 2)
+                                         or not np.isfinite(self.face_uv).all()):
+            raise AvstimError(f"{where}: field 'face_uv' has shape {self.face_uv.shape} (or NaN); expected finite "
+                              f"({self.faces.shape[0]}, 3, 2) texture coordinates per triangle corner")
         for name in ("vertices", "modes", "marker_map"):
             if not np.isfinite(getattr(self, name)).all():
                 raise AvstimError(f"{where}: field '{name}' holds NaN/inf; rebuild the face model")
@@ -139,6 +146,8 @@ class FaceModel:
             extra["uv"] = self.uv.astype(np.float32)
         if self.texture is not None:
             extra["texture"] = np.array(str(self.texture))
+        if self.face_uv is not None:
+            extra["face_uv"] = self.face_uv.astype(np.float32)
         return save_npz(path, dict(
             extra, format=np.array(FACE_FORMAT), vertices=self.vertices.astype(np.float32),
             faces=self.faces.astype(np.int32), face_part=self.face_part.astype(np.int8),
@@ -166,6 +175,7 @@ class FaceModel:
                 raise AvstimError(f"{path}: face model is missing field '{key}'; rebuild it with 'avstim scans build'")
         try:
             return cls(**{k: d[k] for k in fields}, provenance=json.loads(str(d.get("provenance", "{}"))),
-                       uv=d.get("uv"), texture=str(d["texture"]) if "texture" in d else None)
+                       uv=d.get("uv"), texture=str(d["texture"]) if "texture" in d else None,
+                       face_uv=d.get("face_uv"))
         except AvstimError as exc:
             raise AvstimError(str(exc).replace("face model:", f"{path}:", 1)) from None

@@ -10,24 +10,26 @@
    topology, so this is per-vertex offset transfer (deformation transfer in the sense of
    Sumner & Popovic 2004 reduces to it when source and target share a mesh; the local
    deformation gradients are not re-solved here).
-3. Texture: every fitted template vertex gets the UV of its closest point on the scan, so
-   the face model indexes the scan's own albedo image (``uv`` + ``texture``).  The
-   template's teeth, eyes and mouth interior keep their own parts/materials.  This is a
-   UV transfer, not a bake into the template's UV layout: pymeshlab's bake filter
-   (``transfer_attributes_to_texture_per_vertex``, 'Texture Color') segfaults on
-   meshes built from arrays in pymeshlab 2023.12 here; triangles whose corners land in
-   different charts of the scan's atlas are counted in ``provenance['uv_transfer']``.
+3. Texture: when the template has its own UV layout (per-corner UVs, e.g. ICT-FaceKit's
+   OBJ), the scan's albedo is **baked** into it (:func:`scans.bake.bake_texture`,
+   pymeshlab's texture-to-texture transfer): the face model gets ``face_uv`` (the
+   template's corner UVs, seams kept) and a texture image of its own, written beside the
+   face file.  Templates without UVs fall back to a UV transfer (:func:`transfer_uv`):
+   every fitted vertex gets the UV of its closest point on the scan, indexing the scan's
+   own image; triangles whose corners land in different scan charts are counted in
+   ``provenance['uv_transfer']``.  The template's teeth, eyes and mouth interior keep
+   their own parts/materials either way.
 4. The basis is built as for registered scans (:func:`scans.basis.build_face_model`).
 """
 
 from __future__ import annotations
 
 import logging
-import os
 from pathlib import Path
 
 import numpy as np
 
+from render.atomic import atomic_path
 from render.errors import AvstimError
 from scans.align import icp, procrustes
 from scans.basis import build_face_model
@@ -142,8 +144,14 @@ def transfer_uv(scan, fitted_V: np.ndarray, faces: np.ndarray, *, max_dist_mm: f
 
 
 def talking_face(template, scan, landmarks: dict, template_postures: dict, *,
-                 nicp=None, provenance: dict | None = None):
-    """FaceModel (uv + texture when the scan has them) and the Registration."""
+                 nicp=None, provenance: dict | None = None, texture_out=None, texture_size: int = 2048):
+    """FaceModel (textured when the scan is) and the Registration.
+
+    texture_out : path of the baked albedo PNG (used when the template has per-corner UVs,
+        ``template.info['wedge_uv']``); the face's ``texture`` is then that file's name,
+        relative to its folder, so save the face model in the same folder.  Without it (or
+        without template UVs) the face indexes the scan's own image by :func:`transfer_uv`.
+    """
     from scans.register import register
 
     reg = register(template, scan, landmarks, nicp=nicp, scale=True)
@@ -160,7 +168,17 @@ def talking_face(template, scan, landmarks: dict, template_postures: dict, *,
     prov.update({"scan": str(scan.path), "template": str(template.path),
                  "posture_transfer": "template offsets carried by the template->scan similarity"})
     face = build_face_model(_M, template.landmarks, post, provenance=prov, min_marker_mm=0.5)
-    if scan.uv is not None and scan.texture is not None:
+    wedge = getattr(template, "info", {}).get("wedge_uv")
+    textured = scan.uv is not None and scan.texture is not None
+    if textured and texture_out is not None and wedge is not None:
+        from scans.bake import bake_texture
+
+        corner = np.asarray(wedge)[keep]
+        skin = face.face_part == face.part_names.index("skin") if "skin" in face.part_names else slice(None)
+        info = bake_texture(scan, reg.vertices, face.faces[skin], corner[skin], texture_out, size=texture_size)
+        face.face_uv, face.texture = corner, Path(texture_out).name
+        face.provenance["texture_bake"] = {**info, "source": str(scan.texture)}
+    elif textured:
         uv, info = transfer_uv(scan, reg.vertices, template.faces[keep])
         face.uv, face.texture = uv, str(scan.texture)
         face.provenance["uv_transfer"] = info
@@ -183,12 +201,13 @@ LPS_ANCHORS_UNITS = {
 LPS_ATTRIBUTION = ('"Infinite, 3D Head Scan" by Lee Perry-Smith (Infinite-Realities, www.ir-ltd.net), based on a '
                    "work at www.triplegangers.com, licensed under CC BY 3.0 "
                    "(https://creativecommons.org/licenses/by/3.0/). Changes: template mesh fitted to it, "
-                   "texture mapped onto the fitted template, deformed into mouth postures.")
+                   "texture baked into the fitted template's UV layout, deformed into mouth postures.")
 
 
 def build_lee_perry_smith(shared: Path, out_dir: Path, *, nicp=None) -> tuple[FaceModel, Path, dict]:
     """The hero face: ICT-FaceKit template fitted to the Lee Perry-Smith scan, ICT mouth
-    postures transferred, albedo by UV transfer.  Writes out_dir/lps_face.npz (uv into the scan's Map-COL.jpg)."""
+    postures transferred, the scan's albedo baked into ICT's UV layout.  Writes
+    out_dir/lps_face.npz and out_dir/lps_face_albedo.png (the face's texture, by relative name)."""
     from scans.intake import load_scan
     from scans.template import load_template
 
@@ -205,7 +224,7 @@ def build_lee_perry_smith(shared: Path, out_dir: Path, *, nicp=None) -> tuple[Fa
                               max_dist_mm=(15.0, 10.0, 6.0, 4.0, 3.0), n_inner=4, backward_weight=0.0)
     out_dir = Path(out_dir)
     ict_post = ict_postures(ict / "expressions.npz")
-    face, reg = talking_face(tpl, scan, lm, ict_post, nicp=est,
+    face, reg = talking_face(tpl, scan, lm, ict_post, nicp=est, texture_out=out_dir / "lps_face_albedo.png",
                              provenance={"attribution": LPS_ATTRIBUTION, "ict_facekit": "MIT, (c) 2020 USC ICT"})
     to_model_frame(face)
     path = face.save(out_dir / "lps_face.npz")
@@ -224,7 +243,7 @@ SHEET_POSTURES = ("neutral", "jawOpen", "mouthFunnel", "mouthPucker", "mouthSmil
 
 
 def contact_sheet(face: FaceModel, postures: dict, out_png: Path, *, names=SHEET_POSTURES, width: int = 192,
-                  height: int = 240, spp: int = 32, scene: str = "perception") -> Path:
+                  height: int = 240, spp: int = 32, scene: str = "perception", base_dir=None) -> Path:
     """Render the face in each posture (weights from the posture's marker offsets through
     the marker map, as a track would drive it) with render.frames.FaceRenderer; write one
     row of frames as an sRGB PNG."""
@@ -235,7 +254,7 @@ def contact_sheet(face: FaceModel, postures: dict, out_png: Path, *, names=SHEET
 
     spec = presets.get(scene, width=width, height=height, spp=spp)
     spec["camera"] = dict(spec["camera"], distance_mm=480.0, target=[0.0, -45.0, 0.0])
-    r = FaceRenderer(face, spec)
+    r = FaceRenderer(face, spec, base_dir=base_dir)
     white = float(presets.reference_white(spec).mean())
     tiles = []
     for i, name in enumerate(names):
@@ -246,10 +265,8 @@ def contact_sheet(face: FaceModel, postures: dict, out_png: Path, *, names=SHEET
     sheet = np.concatenate(tiles, axis=1)
     mi = backend.mitsuba("rgb")
     out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_png.with_name(".tmp-" + out_png.name)
-    mi.Bitmap(np.ascontiguousarray(sheet)).write(str(tmp))
-    os.replace(tmp, out_png)
+    with atomic_path(out_png) as tmp:
+        mi.Bitmap(np.ascontiguousarray(sheet)).write(str(tmp))
     return out_png
 
 
@@ -258,6 +275,7 @@ if __name__ == "__main__":  # python -m scans.hero SHARED OUT_DIR [SHEET.png]
 
     logging.basicConfig(level=logging.INFO)
     f, p, post = build_lee_perry_smith(Path(sys.argv[1]), Path(sys.argv[2]))
-    print(f"wrote {p}: {len(f.vertices)} vertices, {f.n_modes} modes; uv transfer {f.provenance.get('uv_transfer')}")
+    print(f"wrote {p}: {len(f.vertices)} vertices, {f.n_modes} modes; texture "
+          f"{f.provenance.get('texture_bake') or f.provenance.get('uv_transfer')}")
     if len(sys.argv) > 3:
-        print("wrote", contact_sheet(f, post, Path(sys.argv[3])))
+        print("wrote", contact_sheet(f, post, Path(sys.argv[3]), base_dir=p.parent))
