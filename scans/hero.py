@@ -5,11 +5,10 @@
    landmark file, or derived by a similarity alignment from a few anchor points,
    :func:`landmarks_by_alignment`).
 2. The template's posture set (offsets in its own topology, e.g. ICT's expression
-   shapes) is transferred onto the fitted face: each offset is carried by the
-   template -> scan similarity (rotation and size).  The fitted face shares the template's
-   topology, so this is per-vertex offset transfer (deformation transfer in the sense of
-   Sumner & Popovic 2004 reduces to it when source and target share a mesh; the local
-   deformation gradients are not re-solved here).
+   shapes) is transferred onto the fitted face by deformation transfer (Sumner & Popovic
+   2004; :mod:`scans.transfer`): every triangle of the fitted face takes the template
+   triangle's neutral -> posture deformation gradient, so the offsets follow the new
+   face's own shape (``transfer="similarity"``: offsets only rotated and scaled).
 3. Texture: when the template has its own UV layout (per-corner UVs, e.g. ICT-FaceKit's
    OBJ), the scan's albedo is **baked** into it (:func:`scans.bake.bake_texture`,
    pymeshlab's texture-to-texture transfer): the face model gets ``face_uv`` (the
@@ -34,6 +33,7 @@ from render.errors import AvstimError
 from scans.align import icp, procrustes
 from scans.basis import build_face_model
 from scans.facemodel import FaceModel
+from scans.transfer import transfer_postures
 
 log = logging.getLogger(__name__)
 
@@ -77,11 +77,6 @@ def landmarks_by_alignment(template, scan, anchors: dict) -> dict:
     _, j = scan.tree().query(P)
     pts = {n: scan.vertices[jj] for n, jj in zip(template.landmark_names, j)}
     return {"points": pts, "in_scan": {n: True for n in pts}, "alignment": T}
-
-
-def transfer_postures(template_offsets: dict, alignment) -> dict:
-    """Template-topology offsets {name: (N, 3)} carried by the template -> scan similarity."""
-    return {k: alignment.s * np.asarray(v) @ alignment.R.T for k, v in template_offsets.items()}
 
 
 def ict_postures(expressions_npz: Path, postures: dict = HERO_POSTURES, scale_to_mm: float = 10.0) -> dict:
@@ -144,9 +139,12 @@ def transfer_uv(scan, fitted_V: np.ndarray, faces: np.ndarray, *, max_dist_mm: f
 
 
 def talking_face(template, scan, landmarks: dict, template_postures: dict, *,
-                 nicp=None, provenance: dict | None = None, texture_out=None, texture_size: int = 2048):
-    """FaceModel (textured when the scan is) and the Registration.
+                 nicp=None, provenance: dict | None = None, texture_out=None, texture_size: int = 2048,
+                 transfer: str | None = None):
+    """(FaceModel (textured when the scan is), Registration, transferred postures {name: (N, 3)}).
 
+    transfer : posture transfer method of :func:`scans.transfer.transfer_postures`
+        (default deformation transfer).
     texture_out : path of the baked albedo PNG (used when the template has per-corner UVs,
         ``template.info['wedge_uv']``); the face's ``texture`` is then that file's name,
         relative to its folder, so save the face model in the same folder.  Without it (or
@@ -155,8 +153,9 @@ def talking_face(template, scan, landmarks: dict, template_postures: dict, *,
     from scans.register import register
 
     reg = register(template, scan, landmarks, nicp=nicp, scale=True)
-    post = transfer_postures(template_postures, reg.alignment)
     keep = np.flatnonzero(template.face_part >= 0)
+    post = transfer_postures(template_postures, reg.alignment, method=transfer, template_vertices=template.vertices,
+                             fitted_vertices=reg.vertices, faces=template.faces[keep])
 
     class _M:
         vertices = reg.vertices
@@ -166,7 +165,7 @@ def talking_face(template, scan, landmarks: dict, template_postures: dict, *,
 
     prov = dict(provenance or {})
     prov.update({"scan": str(scan.path), "template": str(template.path),
-                 "posture_transfer": "template offsets carried by the template->scan similarity"})
+                 "posture_transfer": transfer or "deformation"})
     face = build_face_model(_M, template.landmarks, post, provenance=prov, min_marker_mm=0.5)
     wedge = getattr(template, "info", {}).get("wedge_uv")
     textured = scan.uv is not None and scan.texture is not None
@@ -184,7 +183,7 @@ def talking_face(template, scan, landmarks: dict, template_postures: dict, *,
         face.provenance["uv_transfer"] = info
         log.info("%s: uv transferred; %d of %d triangles straddle scan UV charts", scan.path,
                  info["max_uv_span_faces"], info["faces"])
-    return face, reg
+    return face, reg, post
 
 
 # Lee Perry-Smith scan (../shared/data/scans/leeperrysmith, CC BY 3.0): file units -> mm from
@@ -224,11 +223,11 @@ def build_lee_perry_smith(shared: Path, out_dir: Path, *, nicp=None) -> tuple[Fa
                               max_dist_mm=(15.0, 10.0, 6.0, 4.0, 3.0), n_inner=4, backward_weight=0.0)
     out_dir = Path(out_dir)
     ict_post = ict_postures(ict / "expressions.npz")
-    face, reg = talking_face(tpl, scan, lm, ict_post, nicp=est, texture_out=out_dir / "lps_face_albedo.png",
+    face, reg, post = talking_face(tpl, scan, lm, ict_post, nicp=est, texture_out=out_dir / "lps_face_albedo.png",
                              provenance={"attribution": LPS_ATTRIBUTION, "ict_facekit": "MIT, (c) 2020 USC ICT"})
     to_model_frame(face)
     path = face.save(out_dir / "lps_face.npz")
-    return face, path, transfer_postures(ict_post, reg.alignment)
+    return face, path, post
 
 
 def to_model_frame(face: FaceModel, origin_marker: str = "nose_bridge") -> FaceModel:

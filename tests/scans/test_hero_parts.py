@@ -28,5 +28,5 @@ def test_transfer_postures_rotates_and_scales():
     R = Rotation.from_euler("y", 30, degrees=True).as_matrix()
     T = Similarity(R, np.array([5.0, 0, 0]), 1.5)
     d = np.random.default_rng(1).normal(size=(10, 3))
-    out = transfer_postures({"a": d}, T)["a"]
+    out = transfer_postures({"a": d}, T, method="similarity")["a"]
     assert np.allclose(out, 1.5 * d @ R.T)
