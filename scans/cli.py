@@ -3,6 +3,9 @@
 * ``build``    the default MakeHuman face model, or (``--registered``) a face model from ``fit``'s output
 * ``fit``      register a template to every posture scan of one subject -> registered postures .npz
 * ``evaluate`` fit + errors against ground truth (scan-sim layout) -> JSON
+* ``talk``     one neutral (textured) scan of a person -> a talking face model: the template
+  fitted to it, the template's expressions carried over by deformation transfer, the scan's
+  albedo baked into the template's UV layout
 """
 
 from __future__ import annotations
@@ -86,6 +89,39 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_talk(args) -> int:
+    import json
+
+    from render.errors import AvstimError
+    from scans.hero import contact_sheet, face_from_scan, scan_landmarks
+    from scans.intake import load_scan
+
+    try:
+        units = float(args.units)
+    except ValueError:
+        units = args.units
+    mix = None
+    if args.mix:
+        try:
+            mix = json.loads(Path(args.mix).read_text())
+        except (OSError, ValueError) as exc:
+            raise AvstimError(f"{args.mix}: --mix must be a JSON file {{posture: {{expression: weight}}}} "
+                              f"({exc.__class__.__name__})") from None
+    tpl = _template(args)
+    scan = load_scan(args.scan, units=units, uv_origin=args.uv_origin, texture=args.texture)
+    lm = scan_landmarks(tpl, scan, args.landmarks)
+    print(f"registering {args.template} to {args.scan} ...", file=sys.stderr)
+    face, out, post = face_from_scan(scan, tpl, lm, args.expressions, args.out, mix=mix, transfer=args.transfer,
+                                     texture_size=args.texture_size)
+    tex = face.provenance.get("texture_bake") and face.texture
+    print(f"wrote {out}: {len(face.vertices)} vertices, {face.n_modes} modes, {len(post)} postures"
+          + (f"; albedo {out.parent / tex}" if tex else ""))
+    if args.sheet:
+        names = ("neutral",) + tuple(list(post)[:5])
+        print("wrote", contact_sheet(face, post, Path(args.sheet), names=names, base_dir=out.parent))
+    return 0
+
+
 def _template_args(p):
     p.add_argument("--scans", required=True, help="folder of <posture>.ply + <posture>.landmarks.json (neutral.ply required)")
     p.add_argument("--template", required=True, help="template mesh (OBJ/PLY), e.g. ICT-FaceKit neutral.obj")
@@ -112,4 +148,27 @@ def register(subparsers):
     _template_args(e)
     e.add_argument("--json", required=True, help="output JSON")
     e.set_defaults(func=cmd_evaluate)
+    t = sub.add_parser("talk", help="one neutral (textured) scan -> a talking face model")
+    t.add_argument("--scan", required=True, help="the person's neutral scan (PLY/OBJ/GLB)")
+    t.add_argument("--landmarks", required=True,
+                   help='JSON {"landmarks": {name: [x, y, z]}} in the scan\'s frame and units: all the template '
+                        "landmarks, or at least 3 (the rest are placed by alignment)")
+    t.add_argument("--units", default="mm", help="scan units: mm, cm, m, dm, in, auto, or mm per file unit")
+    t.add_argument("--texture", help="albedo image of the scan (when not embedded in the file)")
+    t.add_argument("--uv-origin", default="auto", choices=("auto", "top", "bottom"),
+                   help="which image row the scan's v = 0 is (glTF files differ); auto decides from the texture")
+    t.add_argument("--template", required=True, help="template mesh with UVs (OBJ), e.g. ICT-FaceKit neutral.obj")
+    t.add_argument("--template-landmarks", required=True, help='JSON {"landmarks": {name: vertex index}}')
+    t.add_argument("--template-units", default="auto", help="mm, cm, m, ... or auto (from the size)")
+    t.add_argument("--fit-region", help="comma-separated geometry names of the template's regions.json to fit")
+    t.add_argument("--expressions", required=True,
+                   help="template expression offsets .npz ('names' (E,), 'offsets' (E, N, 3)), e.g. ICT expressions.npz")
+    t.add_argument("--mix", help="JSON {posture: {expression: weight}} (default: the speech postures when the "
+                                 "expressions have ARKit names, else each expression is a posture)")
+    t.add_argument("--transfer", default="deformation", choices=("deformation", "similarity"),
+                   help="posture transfer: deformation transfer (default) or offsets rotated and scaled")
+    t.add_argument("--texture-size", type=int, default=2048, help="baked albedo size in texels")
+    t.add_argument("--out", required=True, help="face model .npz (the albedo is written beside it)")
+    t.add_argument("--sheet", help="also render a contact sheet PNG of a few postures")
+    t.set_defaults(func=cmd_talk)
     return s

@@ -79,19 +79,6 @@ def landmarks_by_alignment(template, scan, anchors: dict) -> dict:
     return {"points": pts, "in_scan": {n: True for n in pts}, "alignment": T}
 
 
-def ict_postures(expressions_npz: Path, postures: dict = HERO_POSTURES, scale_to_mm: float = 10.0) -> dict:
-    with np.load(expressions_npz) as z:
-        names = [str(n) for n in z["names"]]
-        off = z["offsets"]
-    out = {}
-    for pname, mix in postures.items():
-        missing = [e for e in mix if e not in names]
-        if missing:
-            raise AvstimError(f"{expressions_npz}: expressions {missing} missing (field 'names')")
-        out[pname] = scale_to_mm * sum(w * off[names.index(e)].astype(np.float64) for e, w in mix.items())
-    return out
-
-
 def transfer_uv(scan, fitted_V: np.ndarray, faces: np.ndarray, *, max_dist_mm: float = 10.0):
     """Per-vertex UVs (N, 2) image-top into the scan's own texture for the fitted template:
     the closest point on the scan (barycentric on the nearest vertex's triangles).
@@ -186,6 +173,89 @@ def talking_face(template, scan, landmarks: dict, template_postures: dict, *,
     return face, reg, post
 
 
+def template_postures(expressions_npz, template, mix: dict | None = None) -> dict:
+    """Posture offsets {name: (N, 3) mm} of a template from an expression file.
+
+    expressions_npz : ``names`` (E,) and ``offsets`` (E, N, 3) in the template file's units
+        (ICT-FaceKit's ``expressions.npz`` layout), scaled like the template
+        (``template.info['units_scale_to_mm']``).
+    mix : {posture: {expression: weight}}; default :data:`HERO_POSTURES` when the file has
+        those expressions, otherwise every expression is a posture of its own.
+    """
+    path = Path(expressions_npz)
+    if not path.is_file():
+        raise AvstimError(f"{path}: expression file not found; pass an .npz with 'names' and 'offsets'")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            names = [str(n) for n in z["names"]]
+            off = np.asarray(z["offsets"], dtype=np.float64)
+    except (KeyError, ValueError, OSError) as exc:
+        raise AvstimError(f"{path}: needs fields 'names' (E,) and 'offsets' (E, N, 3) ({exc.__class__.__name__})") from None
+    N = len(template.vertices)
+    if off.shape != (len(names), N, 3):
+        raise AvstimError(f"{path}: field 'offsets' has shape {off.shape}; the template has {N} vertices: expected "
+                          f"({len(names)}, {N}, 3) in the template's topology")
+    scale = float(getattr(template, "info", {}).get("units_scale_to_mm", 1.0))
+    if mix is None:
+        wanted = {e for m in HERO_POSTURES.values() for e in m}
+        mix = HERO_POSTURES if wanted <= set(names) else {n: {n: 1.0} for n in names}
+    out = {}
+    for pname, m in mix.items():
+        missing = [e for e in m if e not in names]
+        if missing:
+            raise AvstimError(f"{path}: posture '{pname}' needs expressions {missing}, not in field 'names'")
+        out[pname] = scale * sum(float(w) * off[names.index(e)] for e, w in m.items())
+    return out
+
+
+def scan_landmarks(template, scan, landmarks_path) -> dict:
+    """The scan's landmarks (file in the scan's frame and units): every template landmark, or
+    at least 3 anchors — template landmark names or ``"mean:a,b"`` (the midpoint of two,
+    e.g. an eye centre) — from which the rest are placed by :func:`landmarks_by_alignment`."""
+    from scans.intake import check_landmarks_on_surface, load_landmarks
+
+    lm = load_landmarks(landmarks_path, units_scale=float(scan.report.get("units_scale_to_mm", 1.0)))
+    names = list(template.landmark_names)
+    if all(n in lm["points"] for n in names):
+        check_landmarks_on_surface(scan, lm, where=str(landmarks_path))
+        return lm
+    known = set(names)
+    anchors = {k: p for k, p in lm["points"].items()
+               if k in known or (k.startswith("mean:") and set(k[5:].split(",")) <= known)}
+    if len(anchors) < 3:
+        raise AvstimError(f"{landmarks_path}: {len(anchors)} usable landmarks ({', '.join(anchors) or 'none'}); give "
+                          f"all of {', '.join(names)}, or at least 3 of them (names, or 'mean:a,b' for a midpoint such "
+                          "as an eye centre) to place the rest by alignment")
+    log.warning("%s: %d anchors instead of the %d template landmarks; the others are placed by a similarity "
+                "alignment + ICP (less accurate around the mouth: give them all if you can)", landmarks_path,
+                len(anchors), len(names))
+    return landmarks_by_alignment(template, scan, anchors)
+
+
+def single_scan_nicp():
+    """Non-rigid ICP settings for one neutral scan of a real head (stiffer to the end than the
+    posture-set default: a single scan has no other postures to average out a wrong slide)."""
+    from scans.nicp import NonRigidICP
+
+    return NonRigidICP(landmark_weight=1.0, stiffness=(50.0, 20.0, 10.0, 5.0, 3.0),
+                       max_dist_mm=(15.0, 10.0, 6.0, 4.0, 3.0), n_inner=4, backward_weight=0.0)
+
+
+def face_from_scan(scan, template, landmarks: dict, expressions_npz, out, *, mix: dict | None = None,
+                   transfer: str | None = None, texture_size: int = 2048, nicp=None,
+                   provenance: dict | None = None) -> tuple[FaceModel, Path, dict]:
+    """One neutral (textured) scan -> a talking face model written to ``out`` (.npz), with
+    its baked albedo ``<out stem>_albedo.png`` beside it when the scan is textured and the
+    template has UVs.  Returns (face, path, transferred postures {name: (N, 3)} scan frame)."""
+    out = Path(out)
+    post = template_postures(expressions_npz, template, mix)
+    face, reg, moved = talking_face(template, scan, landmarks, post, nicp=nicp or single_scan_nicp(), transfer=transfer,
+                                    texture_out=out.with_name(out.stem + "_albedo.png"),
+                                    texture_size=texture_size, provenance=provenance)
+    to_model_frame(face)
+    return face, face.save(out), moved
+
+
 # Lee Perry-Smith scan (../shared/data/scans/leeperrysmith, CC BY 3.0): file units -> mm from
 # its README (1 unit ~ 4.8-5 cm from anatomy) and anchor points read off the mesh (file units):
 # nose tip = the max-z point; eye centres = front of the closed-lid pockets (x = +0.55 / -0.71,
@@ -217,17 +287,9 @@ def build_lee_perry_smith(shared: Path, out_dir: Path, *, nicp=None) -> tuple[Fa
     tpl = load_template(ict / "neutral.obj", sim_lm)
     anchors = {k: np.asarray(v) * LPS_MM_PER_UNIT for k, v in LPS_ANCHORS_UNITS.items()}
     lm = landmarks_by_alignment(tpl, scan, anchors)
-    from scans.nicp import NonRigidICP
-
-    est = nicp or NonRigidICP(landmark_weight=1.0, stiffness=(50.0, 20.0, 10.0, 5.0, 3.0),
-                              max_dist_mm=(15.0, 10.0, 6.0, 4.0, 3.0), n_inner=4, backward_weight=0.0)
-    out_dir = Path(out_dir)
-    ict_post = ict_postures(ict / "expressions.npz")
-    face, reg, post = talking_face(tpl, scan, lm, ict_post, nicp=est, texture_out=out_dir / "lps_face_albedo.png",
-                             provenance={"attribution": LPS_ATTRIBUTION, "ict_facekit": "MIT, (c) 2020 USC ICT"})
-    to_model_frame(face)
-    path = face.save(out_dir / "lps_face.npz")
-    return face, path, post
+    return face_from_scan(scan, tpl, lm, ict / "expressions.npz", Path(out_dir) / "lps_face.npz",
+                          nicp=nicp or single_scan_nicp(),
+                          provenance={"attribution": LPS_ATTRIBUTION, "ict_facekit": "MIT, (c) 2020 USC ICT"})
 
 
 def to_model_frame(face: FaceModel, origin_marker: str = "nose_bridge") -> FaceModel:
