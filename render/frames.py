@@ -64,6 +64,25 @@ def face_textures(face: FaceModel, base_dir=None) -> tuple[np.ndarray | None, di
     return uv, tex
 
 
+def face_files(face: FaceModel, face_path) -> list:
+    """The files a face model renders from: its ``.npz`` and every texture it names
+    (relative paths resolved against the file's folder), for hashing and shipping.  Raises
+    :class:`AvstimError` naming the missing texture."""
+    from pathlib import Path
+
+    face_path = Path(face_path)
+    _, tex = face_textures(face, face_path.parent)
+    files = [face_path]
+    for kind, p in sorted(tex.items()):
+        if not p:
+            continue
+        if not Path(p).is_file():
+            raise AvstimError(f"{face_path}: the face model's {kind} texture {p} is missing; keep it beside the "
+                              "face file (texture paths are relative to its folder) or rebuild the face model")
+        files.append(Path(p))
+    return files
+
+
 def split_uv_seams(tris: np.ndarray, corner_uv: np.ndarray):
     """Mesh vertices for per-corner texture coordinates.
 

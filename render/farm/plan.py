@@ -246,7 +246,7 @@ def build(job: Job, *, face=None) -> Plan:
     else:
         face_model = FaceModel.load(job.face)
         face_path = job.face
-    face_sha = sha256_file(face_path)
+    face_sha = _face_sha256(face_model, face_path)
     white = float(presets.reference_white(spec).mean())
     methods = {"face_method": job.face_method, "head_method": job.head_method}
     utts = {st.id: _utterance(st, job.fps, methods) for st in job.stimuli}
@@ -271,6 +271,17 @@ def build(job: Job, *, face=None) -> Plan:
         stims.append(_stimulus_audio(job, c, u, utts, uid))
     return Plan(job=job, spec=spec, face_path=face_path, face_sha256=face_sha, white=white, units=units,
                 stimuli=stims)
+
+
+def _face_sha256(face_model, face_path) -> str:
+    """sha256 of the face file, or (textured faces) of the face file's and its textures' hashes:
+    a changed texture must not reuse frames rendered with the old one."""
+    from render.frames import face_files
+
+    files = face_files(face_model, face_path)
+    if len(files) == 1:
+        return sha256_file(face_path)
+    return sha256_bytes(*[sha256_file(p) for p in files])
 
 
 def _stimulus_audio(job: Job, c, u: _Utterance, utts: dict, uid: str) -> StimPlan:

@@ -62,7 +62,7 @@ def _renderer(face_path: str, face_sha: str, spec: dict, threads: int):
     r = _RENDERERS.get(key)
     if r is None:
         face = FaceModel.load(face_path)
-        r = FaceRenderer(face, spec)
+        r = FaceRenderer(face, spec, base_dir=Path(face_path).parent)  # relative textures beside the face
         _RENDERERS[key] = r
         LOADS["count"] += 1
     return r, info
