@@ -112,7 +112,7 @@ def cmd_talk(args) -> int:
     lm = scan_landmarks(tpl, scan, args.landmarks)
     print(f"registering {args.template} to {args.scan} ...", file=sys.stderr)
     face, out, post = face_from_scan(scan, tpl, lm, args.expressions, args.out, mix=mix, transfer=args.transfer,
-                                     texture_size=args.texture_size)
+                                     texture_size=args.texture_size, markers=args.markers)
     tex = face.provenance.get("texture_bake") and face.texture
     print(f"wrote {out}: {len(face.vertices)} vertices, {face.n_modes} modes, {len(post)} postures"
           + (f"; albedo {out.parent / tex}" if tex else ""))
@@ -167,6 +167,9 @@ def register(subparsers):
                                  "expressions have ARKit names, else each expression is a posture)")
     t.add_argument("--transfer", default="deformation", choices=("deformation", "similarity"),
                    help="posture transfer: deformation transfer (default) or offsets rotated and scaled")
+    t.add_argument("--markers", default="speaker", choices=("speaker", "landmarks"),
+                   help="the face's markers: the recorded speaker's layout glued onto it (default; estimated "
+                        "tracks drive it), or the template's landmarks")
     t.add_argument("--texture-size", type=int, default=2048, help="baked albedo size in texels")
     t.add_argument("--out", required=True, help="face model .npz (the albedo is written beside it)")
     t.add_argument("--sheet", help="also render a contact sheet PNG of a few postures")

@@ -127,11 +127,19 @@ def transfer_uv(scan, fitted_V: np.ndarray, faces: np.ndarray, *, max_dist_mm: f
 
 def talking_face(template, scan, landmarks: dict, template_postures: dict, *,
                  nicp=None, provenance: dict | None = None, texture_out=None, texture_size: int = 2048,
-                 transfer: str | None = None):
+                 transfer: str | None = None, markers: str = "speaker"):
     """(FaceModel (textured when the scan is), Registration, transferred postures {name: (N, 3)}).
+
+    The face model is in the template's axes (the scan's pose undone: +x the subject's
+    left, +y up, +z front for ICT-FaceKit and MakeHuman), in mm, origin at the template's
+    ``nose_bridge`` landmark when it has one; the postures returned are in the same frame.
 
     transfer : posture transfer method of :func:`scans.transfer.transfer_postures`
         (default deformation transfer).
+    markers : ``"speaker"`` (default): the face's markers are the recorded speaker's layout
+        (the GRID/OPTOTRAK names of the shipped estimation models), glued onto the fitted
+        face by :func:`scans.retarget.place_markers`, so estimated tracks drive it directly;
+        ``"landmarks"``: the template's own landmark vertices.
     texture_out : path of the baked albedo PNG (used when the template has per-corner UVs,
         ``template.info['wedge_uv']``); the face's ``texture`` is then that file's name,
         relative to its folder, so save the face model in the same folder.  Without it (or
@@ -144,16 +152,36 @@ def talking_face(template, scan, landmarks: dict, template_postures: dict, *,
     post = transfer_postures(template_postures, reg.alignment, method=transfer, template_vertices=template.vertices,
                              fitted_vertices=reg.vertices, faces=template.faces[keep])
 
+    # into the template's axes: rotation of the registration's similarity undone, size kept
+    R, t = reg.alignment.R, reg.alignment.t
+    lm_v = template.landmarks
+    origin = (reg.vertices[lm_v["nose_bridge"]] - t) @ R if "nose_bridge" in lm_v else np.zeros(3)
+    V = (reg.vertices - t) @ R - origin
+    post = {k: v @ R for k, v in post.items()}
+
     class _M:
-        vertices = reg.vertices
+        vertices = V
         faces = template.faces[keep]
         face_part = template.face_part[keep]
         part_names = template.part_names
 
+    if markers == "speaker":
+        from scans.retarget import place_markers, speaker_layout
+
+        names, rest = speaker_layout()
+        skin = _M.faces[_M.face_part == template.part_names.index("skin")] if "skin" in template.part_names else _M.faces
+        marker_vertex, dist = place_markers(V, skin, {n: V[i] for n, i in lm_v.items()}, names, rest)
+    elif markers == "landmarks":
+        marker_vertex, dist = dict(lm_v), None
+    else:
+        raise AvstimError(f"talking_face: markers={markers!r}; choose one of: speaker, landmarks")
     prov = dict(provenance or {})
     prov.update({"scan": str(scan.path), "template": str(template.path),
-                 "posture_transfer": transfer or "deformation"})
-    face = build_face_model(_M, template.landmarks, post, provenance=prov, min_marker_mm=0.5)
+                 "posture_transfer": transfer or "deformation", "markers": markers,
+                 "frame": "template axes, mm, origin at the template's nose_bridge landmark"})
+    if dist is not None:
+        prov["marker_placement_mm"] = {n: round(float(x), 2) for n, x in zip(marker_vertex, dist)}
+    face = build_face_model(_M, marker_vertex, post, provenance=prov, min_marker_mm=0.5)
     wedge = getattr(template, "info", {}).get("wedge_uv")
     textured = scan.uv is not None and scan.texture is not None
     if textured and texture_out is not None and wedge is not None:
@@ -243,16 +271,16 @@ def single_scan_nicp():
 
 def face_from_scan(scan, template, landmarks: dict, expressions_npz, out, *, mix: dict | None = None,
                    transfer: str | None = None, texture_size: int = 2048, nicp=None,
-                   provenance: dict | None = None) -> tuple[FaceModel, Path, dict]:
+                   provenance: dict | None = None, markers: str = "speaker") -> tuple[FaceModel, Path, dict]:
     """One neutral (textured) scan -> a talking face model written to ``out`` (.npz), with
     its baked albedo ``<out stem>_albedo.png`` beside it when the scan is textured and the
-    template has UVs.  Returns (face, path, transferred postures {name: (N, 3)} scan frame)."""
+    template has UVs (see :func:`talking_face` for the frame and ``markers``).  Returns
+    (face, path, transferred postures {name: (N, 3)} in the face's frame)."""
     out = Path(out)
     post = template_postures(expressions_npz, template, mix)
     face, reg, moved = talking_face(template, scan, landmarks, post, nicp=nicp or single_scan_nicp(), transfer=transfer,
                                     texture_out=out.with_name(out.stem + "_albedo.png"),
-                                    texture_size=texture_size, provenance=provenance)
-    to_model_frame(face)
+                                    texture_size=texture_size, provenance=provenance, markers=markers)
     return face, face.save(out), moved
 
 
@@ -290,14 +318,6 @@ def build_lee_perry_smith(shared: Path, out_dir: Path, *, nicp=None) -> tuple[Fa
     return face_from_scan(scan, tpl, lm, ict / "expressions.npz", Path(out_dir) / "lps_face.npz",
                           nicp=nicp or single_scan_nicp(),
                           provenance={"attribution": LPS_ATTRIBUTION, "ict_facekit": "MIT, (c) 2020 USC ICT"})
-
-
-def to_model_frame(face: FaceModel, origin_marker: str = "nose_bridge") -> FaceModel:
-    """Move the face so the nose bridge is the origin (the model frame the renderer's
-    cameras aim at); the scan's axes already are the model's (+x left, +y up, +z front)."""
-    if origin_marker in face.marker_names:
-        face.vertices = face.vertices - face.vertices[face.marker_vertex[face.marker_names.index(origin_marker)]]
-    return face
 
 
 SHEET_POSTURES = ("neutral", "jawOpen", "mouthFunnel", "mouthPucker", "mouthSmile", "mouthStretch")

@@ -71,3 +71,60 @@ def retarget_to_face(src_markers, src_neutral, src_names, face, *, name_map=None
     off = retarget_offsets(P - np.asarray(src_neutral, np.float64)[None], src_neutral, src_names,
                            face.marker_positions(), face.marker_names, name_map=name_map)
     return face.weights_from_marker_offsets(off)
+
+
+#: the recorded speaker's marker layout (GRID/OPTOTRAK names of the shipped estimation models)
+#: -> the landmark of the scan-sim / ICT-FaceKit set at about the same place, used to align
+#: the layout onto a face built from a template with those landmarks
+SPEAKER_TO_LANDMARKS = {"nose_tip": "nose_tip", "ul_mid": "upper_lip_mid", "ll_mid": "lower_lip_mid",
+                        "ul_left": "upper_lip_L", "ul_right": "upper_lip_R", "ll_left": "lower_lip_L",
+                        "ll_right": "lower_lip_R", "lc_left": "lip_corner_L", "lc_right": "lip_corner_R",
+                        "chin_mid": "chin"}
+
+
+def speaker_layout(models_dir=None) -> tuple[list[str], np.ndarray]:
+    """(names (M,), rest positions (M, 3) mm, model frame) of the marker layout the shipped
+    acoustic/EMG tracks carry: the face PCA's lips-closed rest shape (or its mean)."""
+    from estimation.models import load_model, pca_path, pca_rest
+    from estimation.pca import FacePCA
+    from scans.facemodel import grid_to_model
+
+    pca = load_model(pca_path(models_dir), classes={"FacePCA": FacePCA})
+    names = [str(n) for n in pca.meta["marker_names"]]
+    rest = pca_rest(pca)
+    if rest is None:
+        rest = np.asarray(pca.mean_, np.float64).reshape(len(names), 3)
+    return names, grid_to_model(rest)
+
+
+def place_markers(vertices, faces, landmarks: dict, layout_names, layout_rest, *, name_map=None,
+                  warn_mm: float = 8.0) -> tuple[dict, np.ndarray]:
+    """Glue a marker layout onto a face: {layout name: vertex index} and each marker's distance
+    (mm) to the vertex it landed on.
+
+    vertices (N, 3), faces (F, 3) (the skin: where markers can sit); landmarks {name: (3,)}
+    the face's own landmark positions; layout_rest (M, 3) the layout's neutral markers in the
+    same axis convention.  The layout is aligned to the landmarks by a similarity on the
+    pairs of ``name_map`` (default :data:`SPEAKER_TO_LANDMARKS`, >= 4 needed), then every
+    marker goes to the nearest skin vertex.
+    """
+    import logging
+
+    V = np.asarray(vertices, np.float64)
+    R = np.asarray(layout_rest, np.float64)
+    names = list(layout_names)
+    if R.shape != (len(names), 3):
+        raise AvstimError(f"place_markers: layout rest has shape {R.shape}; expected ({len(names)}, 3)")
+    name_map = SPEAKER_TO_LANDMARKS if name_map is None else dict(name_map)
+    pairs = [(names.index(a), b) for a, b in name_map.items() if a in names and b in landmarks]
+    if len(pairs) < 4:
+        raise AvstimError(f"place_markers: {len(pairs)} of the marker layout's names map to the face's landmarks "
+                          f"({', '.join(landmarks)}); at least 4 are needed — pass name_map={{layout name: landmark}}")
+    T = procrustes(R[[i for i, _ in pairs]], np.array([landmarks[b] for _, b in pairs]), scale=True)
+    skin = np.unique(np.asarray(faces).ravel())
+    d, j = cKDTree(V[skin]).query(T.apply(R))
+    far = [f"{n} {x:.1f} mm" for n, x in zip(names, d) if x > warn_mm]
+    if far:
+        logging.getLogger(__name__).warning("place_markers: markers far from the face surface after alignment "
+                                            "(%s): the face's proportions differ from the speaker's", ", ".join(far))
+    return {n: int(skin[k]) for n, k in zip(names, j)}, d

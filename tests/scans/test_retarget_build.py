@@ -83,3 +83,21 @@ def test_facemodel_uv_shape_checked():
     FaceModel(**kw)  # no uv: old files load
     with pytest.raises(AvstimError, match="field 'uv' has shape"):
         FaceModel(**kw, uv=np.zeros((3, 2)))
+
+
+def test_place_markers_glues_the_layout_onto_the_face():
+    """A layout that is a turned, scaled copy of points of the face lands exactly on them."""
+    from scans.retarget import SPEAKER_TO_LANDMARKS, place_markers
+
+    rng = np.random.default_rng(3)
+    V = rng.normal(0, 40, (300, 3))
+    F = np.arange(300).reshape(100, 3)
+    names = list(SPEAKER_TO_LANDMARKS) + ["extra_a", "extra_b"]
+    at = rng.choice(300, len(names), replace=False)
+    R = Rotation.from_euler("xyz", [20, -10, 5], degrees=True).as_matrix()
+    layout = (V[at] - [1.0, 2.0, 3.0]) @ R / 1.3  # the face's points in another pose and size
+    landmarks = {SPEAKER_TO_LANDMARKS[n]: V[i] for n, i in zip(names, at) if n in SPEAKER_TO_LANDMARKS}
+    mv, d = place_markers(V, F, landmarks, names, layout)
+    assert [mv[n] for n in names] == at.tolist() and np.allclose(d, 0, atol=1e-6)
+    with pytest.raises(AvstimError, match=r"3 of the marker layout's names map to the face's landmarks"):
+        place_markers(V, F, dict(list(landmarks.items())[:3]), names, layout)

@@ -36,7 +36,10 @@ def person(tmp_path):
     v = (90 - P[..., 1]) / 180
     corner = np.stack([np.where(right[:, None], 0.5 + 0.45 * u, 0.45 * u), v], -1)
     _obj(tmp_path / "tpl.obj", tV, tF, corner)
-    lm_idx = {f"m{i}": int(j) for i, j in enumerate(np.argsort(-tV[:, 2])[[0, 40, 80, 120, 160, 200]])}
+    # landmarks with the scan-sim / ICT names, where a face would have them on the cap (+z front)
+    spots = {"nose_tip": (0, 5), "upper_lip_mid": (0, -28), "lower_lip_mid": (0, -40), "lip_corner_L": (24, -34),
+             "lip_corner_R": (-24, -34), "chin": (0, -62), "cheek_L": (45, -15), "cheek_R": (-45, -15)}
+    lm_idx = {n: int(np.argmin(np.linalg.norm(tV[:, :2] - xy, axis=1) - 0.01 * tV[:, 2])) for n, xy in spots.items()}
     (tmp_path / "tpl.json").write_text(json.dumps({"landmarks": lm_idx}))
     T = Rotation.from_euler("xyz", [4, -3, 2], degrees=True).as_matrix()
     sim = lambda X: 1.05 * np.asarray(X) @ T.T + [3.0, -2.0, 5.0]  # noqa: E731
@@ -63,7 +66,7 @@ def _args(d, **over):
     return ["scans", "talk"] + [str(x) for kv in a.items() for x in kv]
 
 
-def test_talk_builds_a_textured_talking_face(person, capsys):
+def test_talk_builds_a_textured_talking_face(person, capsys, speech_wav):
     assert main(_args(person)) == 0
     assert "wrote" in capsys.readouterr().out
     out = person / "out"
@@ -72,6 +75,10 @@ def test_talk_builds_a_textured_talking_face(person, capsys):
     assert face.face_uv is not None and face.face_uv.shape == (len(face.faces), 3, 2)
     assert face.provenance["posture_transfer"] == "deformation"
     assert set(face.provenance["postures"]) >= {"open", "narrow"} and 1 <= face.n_modes <= 2
+    # its markers are the recorded speaker's layout, glued onto the fitted face
+    from scans.retarget import speaker_layout
+
+    assert list(face.marker_names) == speaker_layout()[0] and face.provenance["markers"] == "speaker"
     # the bake carried the scan's gradient: the template's two charts see different reds
     tex = np.array(backend.mitsuba("rgb").Bitmap(str(out / "face_albedo.png")))[..., 0].astype(float)
     assert np.ptp(tex[40:88, 5:55].mean(0)) > 20
@@ -83,11 +90,18 @@ def test_talk_builds_a_textured_talking_face(person, capsys):
     assert r.material_summary["skin_source"] == "textures"
     img = r.render(r.posed_vertices(np.ones(face.n_modes) * 0.5), seed=0)
     assert np.isfinite(img).all() and img.mean() > 0
+    # an estimated track (speaker layout) drives it: a real stimulus from speech
+    rc = main(["render", "--audio", str(speech_wav), "--face", str(out / "face.npz"), "--size", "32x24",
+               "--spp", "1", "--out", str(person / "stim")])
+    assert rc == 0
+    side = json.loads(next((person / "stim").glob("*.json")).read_text())
+    assert side["frame_count"] == 30 and len(set(side["frame_sha256"])) > 1  # 1.2 s at 25 fps, and it moves
+    assert main(["verify", str(next((person / "stim").glob("*.mp4")))]) == 0
 
 
 def test_talk_with_too_few_landmarks_says_what_to_give(person, capsys):
     lm = json.loads((person / "scan.landmarks.json").read_text())["landmarks"]
-    (person / "few.json").write_text(json.dumps({"landmarks": {k: lm[k] for k in ("m0", "m1")}}))
+    (person / "few.json").write_text(json.dumps({"landmarks": {k: lm[k] for k in ("nose_tip", "chin")}}))
     rc = main(_args(person, **{"--landmarks": person / "few.json"}))
     err = capsys.readouterr().err
     assert rc == 2 and "2 usable landmarks" in err and "at least 3" in err
