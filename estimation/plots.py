@@ -20,9 +20,22 @@ from render.errors import AvstimError
 POSE_LABELS = ("rx (deg)", "ry (deg)", "rz (deg)", "tx (mm)", "ty (mm)", "tz (mm)")
 
 
+def have_matplotlib() -> bool:
+    """Whether a real matplotlib is importable.  colour-science puts a ``MagicMock`` in
+    ``sys.modules["matplotlib"]`` when matplotlib is missing, so a bare ``import`` succeeds
+    after ``import colour``; a real package has a ``__file__``."""
+    try:
+        import matplotlib
+    except ImportError:
+        return False
+    return getattr(matplotlib, "__file__", None) is not None
+
+
 def require_matplotlib():
     """The pyplot module with the non-interactive Agg backend, or AvstimError."""
     try:
+        if not have_matplotlib():
+            raise ImportError("matplotlib")
         import matplotlib
 
         matplotlib.use("Agg")

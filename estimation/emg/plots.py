@@ -11,19 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from render.atomic import atomic_path
-from render.errors import AvstimError
 
-
-def require_matplotlib():
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise AvstimError("--plots needs matplotlib, which is not installed; "
-                          "run '.venv/bin/pip install matplotlib' or leave out --plots") from None
-    return plt
+from ..plots import require_matplotlib  # noqa: F401  (re-exported: estimation.emg.cli uses it)
 
 
 def plot_runs(runs: dict, out_dir: Path, *, fps: float, n_pcs: int = 3) -> list[Path]:

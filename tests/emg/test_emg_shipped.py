@@ -154,9 +154,9 @@ def test_plots(emg_dir, tmp_path, capsys):
     out = tmp_path / "e.json"
     argv = ["evaluate-emg", "--data", str(emg_dir), "--json", str(out), "--plots", str(tmp_path / "p"),
             "--methods", "ar2"]
-    try:
-        import matplotlib  # noqa: F401
-    except ImportError:
+    from estimation.plots import have_matplotlib
+
+    if not have_matplotlib():
         assert emg_main(argv) == 2 and "needs matplotlib" in capsys.readouterr().err and not out.exists()
         return
     assert emg_main(argv) == 0

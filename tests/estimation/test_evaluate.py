@@ -34,11 +34,9 @@ def test_evaluate_shipped_models_json_shape(make_recording, tmp_path, monkeypatc
     d = make_recording(nan_frames=(2, 3))
     out = tmp_path / "out" / "scores.json"
     plots = tmp_path / "plots"
-    try:
-        import matplotlib  # noqa: F401
-        have_mpl = True
-    except ImportError:
-        have_mpl = False
+    from estimation.plots import have_matplotlib
+
+    have_mpl = have_matplotlib()  # (colour-science leaves a MagicMock 'matplotlib' when it is missing)
     argv = ["estimate", "evaluate", "--data", str(d), "--json", str(out)]
     if have_mpl:
         argv += ["--plots", str(plots), "--n-plots", "1"]
