@@ -38,11 +38,27 @@ def mode_weights(track, face: FaceModel) -> np.ndarray:
     """(T, K) face-model weights from a track: the track's marker motion (offsets from its
     rest shape, the speaker's lips-closed posture, or its PCA mean when it has none),
     reflected into the model frame and scaled by relative face size, through the face
-    model's marker map.  Markers are matched by name."""
+    model's marker map.  Markers are matched by name; a face whose markers carry another
+    layout's names (e.g. the scan-sim / ICT landmarks of 'scans build --registered') gets the
+    track's motion retargeted (:func:`scans.retarget.retarget_offsets`, aligned on the
+    markers that :data:`scans.retarget.SPEAKER_TO_LANDMARKS` pairs up)."""
     missing = [n for n in face.marker_names if n not in track.marker_names]
     if missing:
-        raise AvstimError(f"the track has no markers {missing} that the face model needs; "
-                          "use a track with the same marker names (GRID/OPTOTRAK layout)")
+        from scans.retarget import SPEAKER_TO_LANDMARKS, retarget_offsets
+
+        to_track = {v: k for k, v in SPEAKER_TO_LANDMARKS.items()}
+        name_map = {n: to_track[n] for n in face.marker_names if to_track.get(n) in track.marker_names}
+        if len(name_map) < 4:
+            raise AvstimError(f"the track has no markers {missing} that the face model needs, and only "
+                              f"{len(name_map)} of the face's markers pair with the track's layout; use a track with "
+                              "the same marker names (GRID/OPTOTRAK layout) or a face built with the speaker's markers "
+                              "('avstim scans talk --markers speaker')")
+        ref = grid_to_model(track.reference)
+        off = retarget_offsets(grid_to_model(track.markers()) - ref, ref, track.marker_names,
+                               face.marker_positions(), face.marker_names, name_map=name_map)
+        log.info("track markers retargeted onto the face's %d markers (aligned on %d pairs)", len(face.marker_names),
+                 len(name_map))
+        return face.weights_from_marker_offsets(off)
     idx = [track.marker_names.index(n) for n in face.marker_names]
     ref = track.reference
     offsets = grid_to_model(track.markers()[:, idx] - ref[idx])

@@ -66,8 +66,11 @@ def _args(d, **over):
     return ["scans", "talk"] + [str(x) for kv in a.items() for x in kv]
 
 
-def test_talk_builds_a_textured_talking_face(person, capsys, speech_wav):
-    assert main(_args(person)) == 0
+@pytest.mark.parametrize("markers", ["speaker", "landmarks"])
+def test_talk_builds_a_textured_talking_face(person, capsys, speech_wav, markers):
+    """Both marker choices give a face that speech drives: the speaker's layout by name, the
+    template's landmarks by retargeting the track onto them."""
+    assert main(_args(person, **{"--markers": markers})) == 0
     assert "wrote" in capsys.readouterr().out
     out = person / "out"
     face = FaceModel.load(out / "face.npz")
@@ -75,10 +78,11 @@ def test_talk_builds_a_textured_talking_face(person, capsys, speech_wav):
     assert face.face_uv is not None and face.face_uv.shape == (len(face.faces), 3, 2)
     assert face.provenance["posture_transfer"] == "deformation"
     assert set(face.provenance["postures"]) >= {"open", "narrow"} and 1 <= face.n_modes <= 2
-    # its markers are the recorded speaker's layout, glued onto the fitted face
+    # its markers: the recorded speaker's layout glued onto the fitted face, or the template's landmarks
     from scans.retarget import speaker_layout
 
-    assert list(face.marker_names) == speaker_layout()[0] and face.provenance["markers"] == "speaker"
+    want = speaker_layout()[0] if markers == "speaker" else list(json.loads((person / "tpl.json").read_text())["landmarks"])
+    assert list(face.marker_names) == want and face.provenance["markers"] == markers
     # the bake carried the scan's gradient: the template's two charts see different reds
     tex = np.array(backend.mitsuba("rgb").Bitmap(str(out / "face_albedo.png")))[..., 0].astype(float)
     assert np.ptp(tex[40:88, 5:55].mean(0)) > 20
