@@ -2,7 +2,7 @@
 
 Scan: scan-sim sim01/neutral remeshed by pymeshlab (isotropic explicit remeshing) to about
 50,000 vertices.  Prints the non-rigid registration time (``scans.register.register``,
-method 'nicp', default schedule) and, as the named baseline measured in the same run, the
+method 'nicp', default schedule, including the smooth-displacement stage of :mod:`scans.smooth`) and, as the named baseline measured in the same run, the
 rigid alignment (landmark Procrustes + trimmed ICP, method 'similarity'), with their ratio.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/scans_register.py [--target 50000]
@@ -31,6 +31,7 @@ def main() -> int:
     import pymeshlab
 
     from scans.intake import load_landmarks, load_scan
+    from scans.nicp import NonRigidICP
     from scans.register import register
     from scans.template import load_template
 
@@ -64,7 +65,8 @@ def main() -> int:
           f"{int(tpl.fit_mask.sum())} of {len(tpl.vertices)} vertices; OMP_NUM_THREADS="
           f"{os.environ.get('OMP_NUM_THREADS', 'unset')}")
     print(f"baseline rigid (landmark Procrustes + trimmed ICP): {t_rigid:.2f} s/scan")
-    print(f"non-rigid (optimal-step NICP, {len(reg.info['nicp']) and reg.info['nicp']['stage'] + 1} stages): "
+    smooth = " + smooth-displacement stage" if "bending" in reg.info["nicp"] else ""
+    print(f"non-rigid (optimal-step NICP, {len(NonRigidICP().stiffness)} stages{smooth}): "
           f"{t_nicp:.2f} s/scan")
     print(f"ratio nicp / rigid baseline: {t_nicp / max(t_rigid, 1e-9):.1f}x")
     return 0

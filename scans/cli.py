@@ -61,7 +61,8 @@ def _nicp_factory(args):
         return None
     from scans.nicp import NonRigidICP
 
-    return lambda: NonRigidICP(stiffness=(50.0, 10.0, 2.0), max_dist_mm=(15.0, 6.0, 3.0), n_inner=1, backward_weight=0.0)
+    return lambda: NonRigidICP(stiffness=(50.0, 10.0, 2.0), max_dist_mm=(15.0, 6.0, 3.0), n_inner=1, backward_weight=0.0,
+                               bending=0.0)
 
 
 def cmd_fit(args) -> int:

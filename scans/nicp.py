@@ -28,7 +28,15 @@ vertices on the surface, at the wrong place along it):
   any tangential motion.
 
 On scan-sim sim01 / sim02 neutral (mean / p95 mm over the face region): old defaults
-1.30 / 3.27 and 1.37 / 3.04; now 1.14 / 2.34 and 1.31 / 2.81.
+1.30 / 3.27 and 1.37 / 3.04; with these two 1.14 / 2.34 and 1.31 / 2.81.
+
+* after the last stage the whole displacement from the (aligned) start is re-solved as the
+  smoothest field that keeps the surface on the scan (:func:`scans.smooth.bending_refine`:
+  point-to-plane data, cotangent bending + a weak membrane energy of the displacement,
+  landmarks): along the surface the vertices then interpolate between the landmarks instead of
+  staying where the closest-point stages left them (``bending``; 0 skips it).  sim01 / sim02
+  neutral: 1.14 -> 0.97 and 1.31 -> 0.98 mm mean (bending 1, membrane 0.1, landmarks 300,
+  then the normal-only step; see ``bending_reference`` for a global stretch).
 
 Coordinates are normalised (centred, scaled to unit RMS radius) for the solve, so
 ``gamma = 1`` and the alpha schedule do not depend on the units.
@@ -80,6 +88,9 @@ def default_normal_search(stiffness) -> np.ndarray:
     return np.select([a >= 20, a >= 10, a >= 5], [50.0, 20.0, 10.0], 0.0)
 
 
+BENDING_REFERENCES = ("affine", "start")
+
+
 class NonRigidICP:
     """Optimal-step non-rigid ICP of a template onto a scan.
 
@@ -103,14 +114,30 @@ class NonRigidICP:
         of the stiffness schedule
     normal_refine : rings of neighbours over which the final normal-only offsets are averaged;
         0 skips the step
-    Learned: vertices_ (n, 3) mm, transforms_ (n, 4, 3), matched_ (n,), history_.
+    bending_reference : what the smooth-displacement stage keeps the displacement smooth from:
+        ``"start"`` (default) the start itself (the similarity-aligned template, or the
+        person's neutral for a posture); ``"affine"`` the start moved by its best global affine
+        fit to the registration.  Neutral scans of scan-sim (mean mm, start / affine): sim01
+        0.97 / 0.975, sim02 0.98 / 1.06, sim03 1.115 / 1.314.  A featureless sphere-cap scan
+        stretched 8 % against its template with 8 landmarks: 1.58 / 0.12 (plain NICP 0.02) —
+        the membrane term resists a global anisotropic stretch that few landmarks and no
+        features pin; pass "affine" for a template whose proportions differ a lot from the scans
+    bending, membrane, bending_landmark_weight, bending_iter : weights (mm^2 per unit vertex area,
+        relative to a point-to-plane data weight of 1 per vertex), landmark weight and
+        re-linearisations of the smooth-displacement stage (:func:`scans.smooth.bending_refine`,
+        reference = the start vertices); bending = 0 skips it
+    Learned: vertices_ (n, 3) mm, transforms_ (n, 4, 3), matched_ (n,), history_,
+    affine_vertices_ (n, 3) mm: where the transforms alone put the vertices (before the
+    smooth-displacement and normal-only steps).
     """
 
     def __init__(self, *, stiffness=(50.0, 20.0, 10.0, 5.0, 2.0),
                  landmark_weight=100.0, n_inner: int = 5,
                  max_dist_mm=(15.0, 10.0, 6.0, 4.0, 3.0), max_angle_deg: float = 50.0,
                  point_to_plane_from: int = 99, gamma: float = 1.0, tol: float = 3e-4,
-                 backward_weight: float = 4.0, normal_search_mm=None, normal_refine: int = 2):
+                 backward_weight: float = 4.0, normal_search_mm=None, normal_refine: int = 2,
+                 bending: float = 1.0, bending_landmark_weight: float = 300.0, bending_iter: int = 4,
+                 membrane: float = 0.1, bending_reference: str = "start"):
         self.stiffness = tuple(stiffness)
         self.landmark_weight = landmark_weight
         self.n_inner = n_inner
@@ -122,11 +149,18 @@ class NonRigidICP:
         self.backward_weight = backward_weight
         self.normal_search_mm = normal_search_mm
         self.normal_refine = normal_refine
+        self.bending = bending
+        self.bending_landmark_weight = bending_landmark_weight
+        self.bending_iter = bending_iter
+        self.membrane = membrane
+        self.bending_reference = bending_reference
 
     def get_params(self, deep: bool = True) -> dict:
         return {k: getattr(self, k) for k in ("stiffness", "landmark_weight", "n_inner", "max_dist_mm",
                                               "max_angle_deg", "point_to_plane_from", "gamma", "tol",
-                                              "backward_weight", "normal_search_mm", "normal_refine")}
+                                              "backward_weight", "normal_search_mm", "normal_refine",
+                                              "bending", "bending_landmark_weight", "bending_iter", "membrane",
+                                              "bending_reference")}
 
     def _per_stage(self, value, name):
         S = len(self.stiffness)
@@ -247,6 +281,25 @@ class NonRigidICP:
             raise AvstimError(f"{scan.path}: only {int(matched.sum())} of {n} template vertices found the scan; "
                               "the scan does not show the face the landmarks point at")
         Vout = (D @ X) * sc + c0
+        self.affine_vertices_ = Vout.copy()
+        if self.bending > 0 and self.bending_iter > 0:
+            from scans.smooth import bending_refine
+
+            if self.bending_reference not in BENDING_REFERENCES:
+                raise AvstimError(f"NonRigidICP: bending_reference={self.bending_reference!r}; choose one of: "
+                                  f"{', '.join(BENDING_REFERENCES)}")
+
+            anchor = {} if anchor_target is None else {"anchor_target": at, "anchor_weight": aw}
+            Vout, bmatched = bending_refine(Vout, F, scan, reference=V0, landmark_index=li, landmark_target=lt,
+                                            bending=self.bending, landmark_weight=self.bending_landmark_weight,
+                                            n_iter=self.bending_iter, max_dist_mm=float(dmax[-1]),
+                                            membrane=self.membrane,
+                                            affine_reference=self.bending_reference == "affine",
+                                            max_angle_deg=self.max_angle_deg, **anchor)
+            db = scan.tree().query(Vout)[0][bmatched]
+            history.append({"stage": len(alphas), "alpha": 0.0, "matched": int(bmatched.sum()),
+                            "median_dist_mm": float(np.median(db)) if len(db) else float("nan"),
+                            "delta": float("nan"), "bending": float(self.bending)})
         if self.normal_refine > 0:
             Vout = self._refine_along_normals(Vout, F, E, scan, float(dmax[-1]), cos_max)
         self.vertices_ = Vout

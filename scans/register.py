@@ -56,6 +56,9 @@ def _carry_along(template_V, fit_idx, nicp: NonRigidICP, aligned_V, k: int = 6) 
         w = 1.0 / np.maximum(d, 1e-6) ** 2
         w /= w.sum(1, keepdims=True)
         out[rest] = nicp.transform_points(aligned_V[rest], nn, w)
+        av = getattr(nicp, "affine_vertices_", None)
+        if av is not None:  # what the last steps added beyond the affines, passed on the same way
+            out[rest] += np.einsum("pk,pkj->pj", w, (nicp.vertices_ - av)[nn])
     return out
 
 

@@ -42,13 +42,21 @@ def _case(tmp_path, hole=True):
 def test_nicp_recovers_an_affine_stretch(tmp_path):
     tpl, scan, lm, truth = _case(tmp_path)
     rig = register(tpl, scan, lm, method="similarity")
+    # the pure method (no backward term, no smooth-displacement stage)
     reg = register(tpl, scan, lm, nicp=NonRigidICP(stiffness=(20.0, 5.0, 2.0), max_dist_mm=(15, 6, 3), n_inner=10,
-                                                   backward_weight=0.0))
+                                                   backward_weight=0.0, bending=0.0))
     e_rig = np.linalg.norm(rig.vertices - truth, axis=1).mean()
     e = np.linalg.norm(reg.vertices - truth, axis=1)
     assert e_rig > 1.5, e_rig  # the stretch is not a similarity
     assert e.mean() < 0.5 and e.mean() < e_rig / 4, (e.mean(), e_rig)
     assert reg.matched.sum() < len(truth)  # vertices over the hole found no partner
+    # with the smooth-displacement stage: measured from the start's best affine fit, a face
+    # wider/longer than the template costs nothing (from the start itself: 1.58 mm mean)
+    for ref, ok in (("affine", lambda m: m < 0.3), ("start", lambda m: m > 0.8)):
+        reg = register(tpl, scan, lm, nicp=NonRigidICP(stiffness=(20.0, 5.0, 2.0), max_dist_mm=(15, 6, 3),
+                                                       n_inner=10, backward_weight=0.0, bending_reference=ref))
+        m = np.linalg.norm(reg.vertices - truth, axis=1).mean()
+        assert ok(m), (ref, m)
 
 
 def test_procrustes_exact_and_robust():
