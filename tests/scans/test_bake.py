@@ -191,5 +191,12 @@ def test_renderer_corner_uvs_without_seams_render_like_vertex_uvs(face, tmp_path
     b.uv, b.face_uv, b.textures = None, uv[face.faces], {"albedo": str(tmp_path / "half.png")}
     ra, rb = FaceRenderer(a, spec), FaceRenderer(b, spec)
     assert all(p[2] is None for p in rb._parts)
+    # the same meshes, buffer for buffer ...
+    for (name, va, _), (_, vb, _) in zip(ra._parts, rb._parts):
+        assert np.array_equal(va, vb)
+        for key in ("vertex_positions", "vertex_texcoords", "faces"):
+            assert np.array_equal(np.array(ra.params[f"{name}.{key}"]), np.array(rb.params[f"{name}.{key}"])), key
+    # ... so the same image (two scene objects: equal up to the LLVM threads' summation order)
     w = np.zeros(face.n_modes)
-    assert np.array_equal(ra.render(ra.posed_vertices(w), seed=3), rb.render(rb.posed_vertices(w), seed=3))
+    ia, ib = ra.render(ra.posed_vertices(w), seed=3), rb.render(rb.posed_vertices(w), seed=3)
+    assert np.abs(ia - ib).max() <= 1e-5 * max(float(ia.max()), 1.0)
