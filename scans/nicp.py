@@ -215,11 +215,9 @@ class NonRigidICP:
         DLtU = DL.T @ Ltn
         X = np.tile(np.r_[np.eye(3), np.zeros((1, 3))], (n, 1))  # identity transforms
         if anchor_target is not None:
-            at = np.asarray(anchor_target, np.float64)
-            aw = np.asarray(anchor_weight, np.float64)
-            if at.shape != (n, 3) or aw.shape != (n,):
-                raise AvstimError(f"NonRigidICP.fit: anchor_target {at.shape} / anchor_weight {aw.shape}; "
-                                  f"expected ({n}, 3) / ({n},)")
+            from scans.smooth import check_anchors
+
+            at, aw = check_anchors(anchor_target, anchor_weight, n, "NonRigidICP.fit")
             Awd = D.T @ sp.diags(aw) @ D
             Awr = D.T @ (aw[:, None] * ((at - c0) / sc))
         else:

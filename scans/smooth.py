@@ -68,6 +68,15 @@ def cotangent_laplacian(V: np.ndarray, F: np.ndarray, *, uniform: bool = False) 
     return L.tocsr(), area
 
 
+def check_anchors(anchor_target, anchor_weight, n: int, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """Per-vertex anchors: targets (n, 3) mm and weights (n,) as float arrays, shapes checked."""
+    at = np.asarray(anchor_target, np.float64)
+    aw = np.asarray(anchor_weight, np.float64)
+    if at.shape != (n, 3) or aw.shape != (n,):
+        raise AvstimError(f"{where}: anchor_target {at.shape} / anchor_weight {aw.shape}; expected ({n}, 3) / ({n},)")
+    return at, aw
+
+
 def bending_refine(V: np.ndarray, F: np.ndarray, scan, *, reference: np.ndarray, landmark_index=None,
                    landmark_target=None, anchor_target=None, anchor_weight=None, bending: float = 1.0,
                    landmark_weight: float = 300.0, n_iter: int = 4, max_dist_mm: float = 3.0,
@@ -116,11 +125,7 @@ def bending_refine(V: np.ndarray, F: np.ndarray, scan, *, reference: np.ndarray,
         np.add.at(Ld, li, float(landmark_weight))
         np.add.at(Lr, li, float(landmark_weight) * lt)
     if anchor_target is not None:
-        at = np.asarray(anchor_target, np.float64)
-        aw = np.asarray(anchor_weight, np.float64)
-        if at.shape != (n, 3) or aw.shape != (n,):
-            raise AvstimError(f"bending_refine: anchor_target {at.shape} / anchor_weight {aw.shape}; "
-                              f"expected ({n}, 3) / ({n},)")
+        at, aw = check_anchors(anchor_target, anchor_weight, n, "bending_refine")
         Ld = Ld + aw
         Lr = Lr + aw[:, None] * at
     iso = sp.kron(sp.diags(Ld), I3, format="csr")
