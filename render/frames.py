@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 from render import backend
 from render.errors import AvstimError
 from scans.facemodel import GRID_TO_MODEL, FaceModel
+from scans.nicp import vertex_normals
 from scenes import materials as mats
 from scenes import presets
 
@@ -100,15 +101,6 @@ def split_uv_seams(tris: np.ndarray, corner_uv: np.ndarray):
     return uniq[:, 0].astype(np.int64), inv.reshape(tris.shape), uniq[:, 1:]
 
 
-def _normals(vertices: np.ndarray, tris: np.ndarray) -> np.ndarray:
-    """(N, 3) area-weighted unit vertex normals of the triangles ``tris`` (zero elsewhere)."""
-    V = np.asarray(vertices, dtype=np.float64)
-    fn = np.cross(V[tris[:, 1]] - V[tris[:, 0]], V[tris[:, 2]] - V[tris[:, 0]])
-    idx = tris.ravel()
-    n = np.stack([np.bincount(idx, np.repeat(fn[:, k], 3), minlength=len(V)) for k in range(3)], axis=1)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-
-
 class FaceRenderer:
     """Renders a face model in a scene preset; the scene is loaded once.
 
@@ -178,7 +170,8 @@ class FaceRenderer:
             if has_uv:
                 mp["vertex_texcoords"] = mi.Float(part_uv.ravel().astype(np.float32))
             if seam_tris is not None:
-                mp["vertex_normals"] = mi.Float(_normals(face.vertices, seam_tris)[vidx].ravel().astype(np.float32))
+                mp["vertex_normals"] = mi.Float(vertex_normals(face.vertices, seam_tris)[vidx].ravel()
+                                                .astype(np.float32))
             mp.update()
             shapes[f"face_{part}"] = mesh
             self._parts.append((f"face_{part}", vidx, seam_tris))
@@ -203,7 +196,7 @@ class FaceRenderer:
             self.params[key] = mi.Float(vertices[vidx].ravel().astype(np.float32))
             if seam_tris is not None:
                 self.params[f"{name}.vertex_normals"] = mi.Float(
-                    _normals(vertices, seam_tris)[vidx].ravel().astype(np.float32))
+                    vertex_normals(vertices, seam_tris)[vidx].ravel().astype(np.float32))
         self.params.update()
 
     def render(self, vertices: np.ndarray, seed: int) -> np.ndarray:

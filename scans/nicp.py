@@ -63,11 +63,12 @@ def mesh_edges(faces: np.ndarray) -> np.ndarray:
 
 
 def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """(N, 3) area-weighted unit vertex normals."""
+    """(N, 3) area-weighted unit vertex normals of the triangles F (zero for vertices in none)."""
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F)
     fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    N = np.zeros_like(V)
-    for k in range(3):
-        np.add.at(N, F[:, k], fn)
+    idx = F.ravel()
+    N = np.stack([np.bincount(idx, np.repeat(fn[:, k], 3), minlength=len(V)) for k in range(3)], axis=1)
     return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
 
 

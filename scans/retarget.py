@@ -12,11 +12,15 @@ nearest source markers (inverse-distance weights on the aligned neutrals).
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 from scipy.spatial import cKDTree
 
 from render.errors import AvstimError
 from scans.align import procrustes
+
+log = logging.getLogger(__name__)
 
 
 def face_size(points: np.ndarray) -> float:
@@ -108,8 +112,6 @@ def place_markers(vertices, faces, landmarks: dict, layout_names, layout_rest, *
     pairs of ``name_map`` (default :data:`SPEAKER_TO_LANDMARKS`, >= 4 needed), then every
     marker goes to the nearest skin vertex.
     """
-    import logging
-
     V = np.asarray(vertices, np.float64)
     R = np.asarray(layout_rest, np.float64)
     names = list(layout_names)
@@ -127,6 +129,6 @@ def place_markers(vertices, faces, landmarks: dict, layout_names, layout_rest, *
     d, j = cKDTree(V[skin]).query(T.apply(R))
     far = [f"{n} {x:.1f} mm" for n, x in zip(names, d) if x > warn_mm]
     if far:
-        logging.getLogger(__name__).warning("place_markers: markers far from the face surface after alignment "
+        log.warning("place_markers: markers far from the face surface after alignment "
                                             "(%s): the face's proportions differ from the speaker's", ", ".join(far))
     return {n: int(skin[k]) for n, k in zip(names, j)}, d

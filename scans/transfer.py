@@ -55,8 +55,8 @@ def _frames(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return np.stack([e1, e2, n], axis=2)
 
 
-def _inverse_frames(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    W = _frames(V, F)
+def _inverse_frames(W: np.ndarray) -> np.ndarray:
+    """(F, 3, 3) inverses of triangle frames from :func:`_frames`."""
     if np.any(np.abs(np.linalg.det(W)) < 1e-18):
         raise AvstimError("deformation transfer: the template has degenerate (zero-area) triangles; "
                           "clean the template mesh (pymeshlab meshing_remove_null_faces)")
@@ -65,7 +65,7 @@ def _inverse_frames(V: np.ndarray, F: np.ndarray) -> np.ndarray:
 
 def deformation_gradients(neutral: np.ndarray, posed: np.ndarray, faces: np.ndarray, *, inv=None) -> np.ndarray:
     """(F, 3, 3) deformation gradient of every triangle from ``neutral`` (N, 3) to ``posed`` (N, 3)."""
-    return _frames(posed, faces) @ (_inverse_frames(neutral, faces) if inv is None else inv)
+    return _frames(posed, faces) @ (_inverse_frames(_frames(neutral, faces)) if inv is None else inv)
 
 
 def _edge_system(N: int, F: np.ndarray):
@@ -106,7 +106,8 @@ def deformation_transfer(source_neutral: np.ndarray, source_offsets: dict, targe
     part = np.where(used, part, -1)
     pins = np.array([np.flatnonzero(part == c)[0] for c in np.unique(part[used])])
     # triangles of the target that are folded or crushed relative to the source take offset transfer
-    Ws_inv, Ws, Wx = _inverse_frames(S, F), _frames(S, F), _frames(X, F)
+    Ws, Wx = _frames(S, F), _frames(X, F)
+    Ws_inv = _inverse_frames(Ws)
     flipped = (Ws[:, :, 2] * Wx[:, :, 2]).sum(1) <= 0
     sv = np.linalg.svd(Wx @ Ws_inv, compute_uv=False)  # source -> target triangle stretch
     bad = flipped | (sv[:, 0] > MAX_DISTORTION * sv[:, -1])
