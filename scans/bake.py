@@ -131,15 +131,7 @@ def bake_texture(scan, vertices: np.ndarray, faces: np.ndarray, corner_uv: np.nd
                               "registered) or raise max_dist_mm")
         with atomic_path(out_png) as t:
             mi.Bitmap(np.ascontiguousarray(img)).write(str(t))
-    info = {"size": int(size), "texels_in_charts": float(_chart_fraction(C)),
-            "max_dist_mm": float(max_dist_mm), "seconds": round(time.perf_counter() - t0, 2),
+    info = {"size": int(size), "max_dist_mm": float(max_dist_mm), "seconds": round(time.perf_counter() - t0, 2),
             "filter": "pymeshlab transfer_attributes_to_texture_per_vertex (Texture Color, pull-push)"}
     log.info("baked %s into %s (%d x %d texels) in %.1f s", scan.texture, out_png, size, size, info["seconds"])
     return info
-
-
-def _chart_fraction(corner_uv: np.ndarray) -> float:
-    """Share of the atlas covered by the UV triangles (sum of |areas|, capped at 1)."""
-    a, b, c = corner_uv[:, 0], corner_uv[:, 1], corner_uv[:, 2]
-    area = 0.5 * np.abs((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1]))
-    return min(float(area.sum()), 1.0)

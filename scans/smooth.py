@@ -23,8 +23,8 @@ Measured on scan-sim neutral scans after the default non-rigid ICP (mean error o
 region, mm; sim01 / sim02): ICP 1.14 / 1.31; bending 1 alone 1.07 / 1.13 (0.3: 1.06 / 1.15, 3: 1.10,
 100: 1.53, 1000: 2.47); + membrane 0.1: 1.00 / 1.02 (0.03: 1.02 / 1.07, 0.3: 1.05, 1: 1.29).
 What did not help: uniform instead of cotangent weights (1.19), a point-to-point share
-(``point_weight`` 0.1: 1.01 / -, with normal-aware correspondences, ``normal_search_mm`` 5: 1.00 /
-1.18; both measured with bending 1 and no membrane), a coarse-to-fine bending schedule 10-3-1 (1.09), landmarks projected onto the scan
+(0.1: 1.01 / -), normal-aware correspondences (position + 5 mm x normal: 1.00 /
+1.18; both measured with options since removed, with bending 1 and no membrane), a coarse-to-fine bending schedule 10-3-1 (1.09), landmarks projected onto the scan
 (1.01 / 1.01), the smoothness measured from an affine fit instead of the similarity-aligned
 reference (``affine_reference``: 1.01 / 1.10; it is what a global anisotropic stretch needs) or
 from a similarity fit (0.96 / 1.03).
@@ -36,7 +36,6 @@ import logging
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.spatial import cKDTree
 
 from render.errors import AvstimError
 from scans.nicp import _solve_spd, vertex_normals
@@ -80,8 +79,7 @@ def check_anchors(anchor_target, anchor_weight, n: int, where: str) -> tuple[np.
 def bending_refine(V: np.ndarray, F: np.ndarray, scan, *, reference: np.ndarray, landmark_index=None,
                    landmark_target=None, anchor_target=None, anchor_weight=None, bending: float = 1.0,
                    landmark_weight: float = 300.0, n_iter: int = 4, max_dist_mm: float = 3.0,
-                   max_angle_deg: float = 50.0, area_weighted: bool = True, point_weight: float = 0.0,
-                   normal_search_mm: float = 0.0, uniform: bool = False, membrane: float = 0.1,
+                   max_angle_deg: float = 50.0, area_weighted: bool = True, membrane: float = 0.1,
                    affine_reference: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Refine registered vertices V (n, 3) mm (on the scan already) with faces F (F, 3).
 
@@ -100,7 +98,7 @@ def bending_refine(V: np.ndarray, F: np.ndarray, scan, *, reference: np.ndarray,
     lt = np.zeros((0, 3)) if landmark_target is None else np.asarray(landmark_target, np.float64)
     if lt.shape != (len(li), 3):
         raise AvstimError(f"bending_refine: landmark_target {lt.shape}; expected ({len(li)}, 3)")
-    L, area = cotangent_laplacian(R, F, uniform=uniform)
+    L, area = cotangent_laplacian(R, F)
     am = float(area.mean())
     # bending per unit (mean) vertex area: B = L^T M^-1 L, scaled so mu is independent of the mesh density
     B = (L.T @ sp.diags(am / area) @ L).tocsr()
@@ -134,22 +132,15 @@ def bending_refine(V: np.ndarray, F: np.ndarray, scan, *, reference: np.ndarray,
     r3 = np.repeat(np.arange(n) * 3, 9) + np.tile(np.repeat(np.arange(3), 3), n)
     c3 = np.repeat(np.arange(n) * 3, 9) + np.tile(np.tile(np.arange(3), 3), n)
     ok = np.zeros(n, bool)
-    tree6 = None
     for it in range(int(n_iter)):
         nX = vertex_normals(X, F)
-        if normal_search_mm > 0:  # closest in position and normal (see scans.nicp)
-            if tree6 is None:
-                tree6 = cKDTree(np.c_[scan.vertices, normal_search_mm * scan.normals])
-            _, j = tree6.query(np.c_[X, normal_search_mm * nX])
-            d = np.linalg.norm(scan.vertices[j] - X, axis=1)
-        else:
-            d, j = tree.query(X)
+        d, j = tree.query(X)
         nq = scan.normals[j]
         ok = (~scan.boundary[j]) & (d < max_dist_mm) & (np.einsum("ij,ij->i", nX, nq) > cos_max)
         w = dw * ok
-        blocks = w[:, None, None] * (nq[:, :, None] * nq[:, None, :] + point_weight * np.eye(3))  # w (n n^T + p I)
+        blocks = w[:, None, None] * (nq[:, :, None] * nq[:, None, :])  # point-to-plane: w n n^T
         Dm = sp.csr_matrix((blocks.ravel(), (r3, c3)), shape=(3 * n, 3 * n))
-        rhs_d = (w * np.einsum("ij,ij->i", nq, scan.vertices[j]))[:, None] * nq + (point_weight * w)[:, None] * scan.vertices[j]
+        rhs_d = (w * np.einsum("ij,ij->i", nq, scan.vertices[j]))[:, None] * nq
         A = Bb + Dm + iso
         rhs = base + rhs_d.ravel() + Lr.ravel()
         Xn = _solve_spd(A, rhs[:, None])[:, 0].reshape(n, 3)
