@@ -39,7 +39,7 @@ def mode_weights(track, face: FaceModel) -> np.ndarray:
     rest shape, the speaker's lips-closed posture, or its PCA mean when it has none),
     reflected into the model frame and scaled by relative face size, through the face
     model's marker map.  Markers are matched by name; a face whose markers carry another
-    layout's names (e.g. the scan-sim / ICT landmarks of 'scans build --registered') gets the
+    layout's names (e.g. the scan-sim / ICT landmarks of '--markers landmarks') gets the
     track's motion retargeted (:func:`scans.retarget.retarget_offsets`, aligned on the
     markers that :data:`scans.retarget.SPEAKER_TO_LANDMARKS` pairs up)."""
     missing = [n for n in face.marker_names if n not in track.marker_names]

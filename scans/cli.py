@@ -22,7 +22,7 @@ def cmd_build(args) -> int:
             from render.errors import AvstimError
 
             raise AvstimError("scans build --registered needs --out FACE.npz")
-        face = build_from_registered(args.registered, variance=args.variance)
+        face = build_from_registered(args.registered, variance=args.variance, markers=args.markers)
         out = Path(args.out)
         face.save(out)
     else:
@@ -140,6 +140,9 @@ def register(subparsers):
     b.add_argument("--out", help="face model .npz (default: the cache, for the MakeHuman face)")
     b.add_argument("--registered", help="registered postures .npz from 'avstim scans fit'")
     b.add_argument("--variance", type=float, default=0.99, help="explained variance that picks K modes")
+    b.add_argument("--markers", default="speaker", choices=("speaker", "landmarks"),
+                   help="with --registered: the face's markers, the recorded speaker's layout glued onto the "
+                        "neutral (default; estimated tracks drive it) or the template's landmarks")
     b.set_defaults(func=cmd_build)
     f = sub.add_parser("fit", help="register a template to one subject's posture scans")
     _template_args(f)

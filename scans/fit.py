@@ -4,8 +4,10 @@ marker map, :mod:`scans.basis`).
 
 Registered file (``.npz``, no pickle): ``format`` = 'avstim-registered/1', ``postures`` (P,) str
 (``neutral`` first), ``vertices`` (P, N, 3) float32 mm, every posture rigidly moved into the
-registered neutral's frame, ``faces`` (F, 3), ``face_part`` (F,), ``part_names``,
-``landmark_names`` (M,), ``landmark_vertex`` (M,), optional ``uv`` (N, 2), ``provenance`` json.
+registered neutral's frame and that frame turned into the template's axes (``frame``:
+:data:`scans.register.TEMPLATE_AXES`; files written before ``frame`` existed are in the neutral
+scan's frame), ``faces`` (F, 3), ``face_part`` (F,), ``part_names``, ``landmark_names`` (M,),
+``landmark_vertex`` (M,), optional ``uv`` (N, 2), ``provenance`` json.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from render.atomic import save_npz
 from render.errors import AvstimError
 from scans.basis import build_face_model
 from scans.evaluate import postures_in_neutral_frame, register_subject
+from scans.register import TEMPLATE_AXES, to_template_axes
 
 REG_FORMAT = "avstim-registered/1"
 
@@ -28,14 +31,16 @@ def fit_subject(template, folder, out, *, postures=None, nicp_factory=None, prog
     off = postures_in_neutral_frame(template, regs)
     N = regs["neutral"]["registration"].vertices
     names = list(regs)
-    V = np.stack([N + off[n][0] for n in names])
+    V, _ = to_template_axes(np.stack([N + off[n][0] for n in names]), regs["neutral"]["registration"].alignment,
+                            template.landmarks)
     keep = template.face_part >= 0
     prov = {"scans": str(folder), "template": str(template.path),
             "registration": {n: {k: v for k, v in regs[n]["registration"].info.items() if k != "landmark_surface_mm"}
                              for n in names}}
     out = Path(out)
     extra = {} if template.uv is None else {"uv": template.uv.astype(np.float32)}
-    save_npz(out, dict(format=np.array(REG_FORMAT), postures=np.array(names), vertices=V.astype(np.float32),
+    save_npz(out, dict(format=np.array(REG_FORMAT), frame=np.array(TEMPLATE_AXES), postures=np.array(names),
+                       vertices=V.astype(np.float32),
                        faces=template.faces[keep].astype(np.int32), face_part=template.face_part[keep].astype(np.int8),
                        part_names=np.array(template.part_names), landmark_names=np.array(template.landmark_names),
                        landmark_vertex=template.landmark_index.astype(np.int32),
@@ -48,9 +53,19 @@ class _Mesh:
         self.vertices, self.faces, self.face_part, self.part_names = vertices, faces, face_part, part_names
 
 
-def build_from_registered(path, *, variance: float = 0.99, alpha="loo"):
+def build_from_registered(path, *, variance: float = 0.99, alpha="loo", markers: str = "speaker"):
     """FaceModel from a registered-postures file; alpha: the marker map's ridge penalty, by
-    default chosen by leave-one-posture-out (:func:`scans.basis.choose_alpha`)."""
+    default chosen by leave-one-posture-out (:func:`scans.basis.choose_alpha`).
+
+    markers : ``"speaker"`` (default): the face's markers are the recorded speaker's layout (the
+        GRID/OPTOTRAK names of the shipped estimation models) glued onto the registered neutral by
+        :func:`scans.retarget.place_markers` (the template's landmarks must include the scan-sim /
+        ICT names it aligns on), so estimated tracks drive the face marker for marker, as for
+        ``scans talk``; ``"landmarks"``: the template's landmark vertices (tracks are then
+        retargeted by name and nearest marker at render time).
+    """
+    if markers not in ("speaker", "landmarks"):
+        raise AvstimError(f"build_from_registered: markers={markers!r}; choose one of: speaker, landmarks")
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -68,10 +83,23 @@ def build_from_registered(path, *, variance: float = 0.99, alpha="loo"):
     V = d["vertices"].astype(np.float64)
     neutral = V[0]
     postures = {n: V[i] - neutral for i, n in enumerate(names) if i > 0}
-    mesh = _Mesh(neutral, d["faces"], d["face_part"], tuple(map(str, d["part_names"])))
+    part_names = tuple(map(str, d["part_names"]))
+    mesh = _Mesh(neutral, d["faces"], d["face_part"], part_names)
     mv = {str(n): int(i) for n, i in zip(d["landmark_names"], d["landmark_vertex"])}
     prov = json.loads(str(d.get("provenance", "{}")))
-    prov["registered_file"] = str(path)
+    prov.update({"registered_file": str(path), "markers": markers})
+    if "frame" in d:
+        prov["frame"] = str(d["frame"])
+    if markers == "speaker":
+        from scans.retarget import place_markers, speaker_layout
+
+        lnames, rest = speaker_layout()
+        skin = mesh.faces[mesh.face_part == part_names.index("skin")] if "skin" in part_names else mesh.faces
+        try:
+            mv, dist = place_markers(neutral, skin, {n: neutral[i] for n, i in mv.items()}, lnames, rest)
+        except AvstimError as exc:
+            raise AvstimError(f"{path}: {exc}") from None
+        prov["marker_placement_mm"] = {n: round(float(x), 2) for n, x in zip(mv, dist)}
     face = build_face_model(mesh, mv, postures, variance=variance, min_marker_mm=0.5, alpha=alpha, provenance=prov)
     if "uv" in d:
         face.uv = d["uv"].astype(np.float64)

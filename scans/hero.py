@@ -145,7 +145,7 @@ def talking_face(template, scan, landmarks: dict, template_postures: dict, *,
         relative to its folder, so save the face model in the same folder.  Without it (or
         without template UVs) the face indexes the scan's own image by :func:`transfer_uv`.
     """
-    from scans.register import register
+    from scans.register import TEMPLATE_AXES, register, to_template_axes
 
     reg = register(template, scan, landmarks, nicp=nicp, scale=True)
     keep = np.flatnonzero(template.face_part >= 0)
@@ -153,11 +153,9 @@ def talking_face(template, scan, landmarks: dict, template_postures: dict, *,
                              fitted_vertices=reg.vertices, faces=template.faces[keep])
 
     # into the template's axes: rotation of the registration's similarity undone, size kept
-    R, t = reg.alignment.R, reg.alignment.t
     lm_v = template.landmarks
-    origin = (reg.vertices[lm_v["nose_bridge"]] - t) @ R if "nose_bridge" in lm_v else np.zeros(3)
-    V = (reg.vertices - t) @ R - origin
-    post = {k: v @ R for k, v in post.items()}
+    V, _ = to_template_axes(reg.vertices, reg.alignment, lm_v)
+    post = {k: v @ reg.alignment.R for k, v in post.items()}
 
     class _M:
         vertices = V
@@ -178,7 +176,7 @@ def talking_face(template, scan, landmarks: dict, template_postures: dict, *,
     prov = dict(provenance or {})
     prov.update({"scan": str(scan.path), "template": str(template.path),
                  "posture_transfer": transfer or "deformation", "markers": markers,
-                 "frame": "template axes, mm, origin at the template's nose_bridge landmark"})
+                 "frame": TEMPLATE_AXES})
     if dist is not None:
         prov["marker_placement_mm"] = {n: round(float(x), 2) for n, x in zip(marker_vertex, dist)}
     face = build_face_model(_M, marker_vertex, post, provenance=prov, min_marker_mm=0.5)

@@ -94,6 +94,21 @@ def static_anchor(start: np.ndarray, scan, landmark_start: np.ndarray, landmark_
     return target, w
 
 
+TEMPLATE_AXES = "template axes, mm, origin at the template's nose_bridge landmark (the scan's pose undone, the person's size kept)"
+
+
+def to_template_axes(vertices: np.ndarray, alignment: Similarity, landmarks: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Registered vertices (..., N, 3) in a scan's frame -> the template's axes (the rotation
+    and translation of the template -> scan ``alignment`` undone, its scale kept: the person's
+    size), origin at the ``nose_bridge`` landmark vertex of the first (neutral) shape when
+    ``landmarks`` ({name: vertex index}) has one.  Returns (vertices, origin (3,)), origin in the
+    rotated frame: ``(x - alignment.t) @ alignment.R - origin``."""
+    V = (np.asarray(vertices, np.float64) - alignment.t) @ alignment.R
+    first = V if V.ndim == 2 else V.reshape(-1, *V.shape[-2:])[0]
+    origin = first[landmarks["nose_bridge"]].copy() if "nose_bridge" in landmarks else np.zeros(3)
+    return V - origin, origin
+
+
 def register(template, scan, landmarks: dict, *, method: str = "nicp", scale: bool = True,
              nicp: NonRigidICP | None = None, start_vertices: np.ndarray | None = None,
              callback=None, hold_static: float | None = None) -> Registration:

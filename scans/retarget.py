@@ -123,7 +123,8 @@ def place_markers(vertices, faces, landmarks: dict, layout_names, layout_rest, *
         raise AvstimError(f"place_markers: {len(pairs)} of the marker layout's names map to the face's landmarks "
                           f"({', '.join(landmarks)}); at least 4 are needed: name the template's landmarks like the "
                           f"scan-sim set ({', '.join(sorted(set(name_map.values())))}), pass name_map={{layout name: "
-                          "landmark}}, or keep the template's landmarks as markers ('scans talk --markers landmarks')")
+                          "landmark}}, or keep the template's landmarks as markers (--markers landmarks of 'scans talk' / "
+                          "'scans build --registered')")
     T = procrustes(R[[i for i, _ in pairs]], np.array([landmarks[b] for _, b in pairs]), scale=True)
     skin = np.unique(np.asarray(faces).ravel())
     d, j = cKDTree(V[skin]).query(T.apply(R))

@@ -54,7 +54,7 @@ def _registered(tmp_path, P=5, N=300):
 
 def test_build_from_registered_roundtrip(tmp_path):
     p, V = _registered(tmp_path)
-    face = build_from_registered(p)
+    face = build_from_registered(p, markers="landmarks")
     assert face.n_modes == 2  # two true modes explain the postures
     for i in range(1, len(V)):  # every posture is reproduced by its marker offsets
         off = V[i, face.marker_vertex] - V[0, face.marker_vertex]
@@ -101,3 +101,65 @@ def test_place_markers_glues_the_layout_onto_the_face():
     assert [mv[n] for n in names] == at.tolist() and np.allclose(d, 0, atol=1e-6)
     with pytest.raises(AvstimError, match=r"3 of the marker layout's names map to the face's landmarks"):
         place_markers(V, F, dict(list(landmarks.items())[:3]), names, layout)
+
+
+def _subject(tmp_path):
+    """A template cap with scan-sim / ICT landmark names and a subject scanned in two postures:
+    the cap 5 % larger, turned and moved, neutral and with its lower part pulled down."""
+    from tests.scans.conftest import face_like, write_ply
+
+    tV, tF = face_like(subdiv=3)
+    obj = tmp_path / "tpl.obj"
+    obj.write_text("".join(f"v {a} {b} {c}\n" for a, b, c in tV) + "".join(f"f {a+1} {b+1} {c+1}\n" for a, b, c in tF))
+    spots = {"nose_bridge": (0, 30), "nose_tip": (0, 5), "upper_lip_mid": (0, -28), "lower_lip_mid": (0, -40),
+             "lip_corner_L": (24, -34), "lip_corner_R": (-24, -34), "chin": (0, -62), "cheek_L": (45, -15),
+             "cheek_R": (-45, -15)}
+    lm = {n: int(np.argmin(np.linalg.norm(tV[:, :2] - xy, axis=1) - 0.01 * tV[:, 2])) for n, xy in spots.items()}
+    (tmp_path / "tpl.json").write_text(json.dumps({"landmarks": lm}))
+    R = Rotation.from_euler("xyz", [4, -3, 2], degrees=True).as_matrix()
+    sim = lambda X: 1.05 * np.asarray(X) @ R.T + [3.0, -2.0, 5.0]  # noqa: E731
+    low = np.exp(-((tV[:, 1] + 50) ** 2 + tV[:, 0] ** 2) / 800)[:, None]
+    subj = tmp_path / "subject"
+    subj.mkdir()
+    for name, V in (("neutral", tV), ("open", tV + low * [0, -6.0, 2.0])):
+        write_ply(subj / f"{name}.ply", sim(V), tF)
+        (subj / f"{name}.landmarks.json").write_text(json.dumps({"landmarks": {n: sim(V[i]).tolist() for n, i in lm.items()}}))
+    return obj, tmp_path / "tpl.json", subj, tV, lm
+
+
+def test_fit_then_build_gives_template_axes_and_speaker_markers(tmp_path, capsys):
+    from render.cli import main
+    from scans.retarget import SPEAKER_TO_LANDMARKS, speaker_layout
+
+    obj, tlm, subj, tV, lm = _subject(tmp_path)
+    reg = tmp_path / "reg.npz"
+    assert main(["scans", "fit", "--scans", str(subj), "--template", str(obj), "--template-landmarks", str(tlm),
+                 "--template-units", "mm", "--fast", "--out", str(reg)]) == 0
+    with np.load(reg) as z:
+        V, frame = z["vertices"], str(z["frame"])
+    assert "template axes" in frame
+    # the scan's pose undone, the person's size kept, origin at the nose bridge
+    want = 1.05 * (tV - tV[lm["nose_bridge"]])
+    assert np.abs(V[0][lm["nose_bridge"]]).max() < 1e-3
+    assert np.linalg.norm(V[0] - want, axis=1).mean() < 0.5
+    names, _ = speaker_layout()
+    out = tmp_path / "face.npz"
+    assert main(["scans", "build", "--registered", str(reg), "--out", str(out)]) == 0
+    face = FaceModel.load(out)
+    assert list(face.marker_names) == names and face.provenance["markers"] == "speaker"
+    # the markers aligned on landmarks sit at those landmarks' vertices or next to them
+    for s, t in SPEAKER_TO_LANDMARKS.items():
+        if t in lm:
+            assert np.linalg.norm(face.vertices[face.marker_vertex[names.index(s)]] - V[0][lm[t]]) < 15.0
+    # the posture moves the markers: a track of the speaker's layout drives the face by name
+    assert face.n_modes == 1 and face.weight_limit[0] > 0
+    own = build_from_registered(reg, markers="landmarks")
+    assert list(own.marker_names) == list(lm)
+    with pytest.raises(AvstimError, match="markers='dots'; choose one of: speaker, landmarks"):
+        build_from_registered(reg, markers="dots")
+
+
+def test_build_speaker_markers_need_mapped_landmarks(tmp_path):
+    p, _ = _registered(tmp_path)  # landmarks named m0..m9: nothing to align the speaker layout on
+    with pytest.raises(AvstimError, match=r"reg.npz: place_markers: 0 of the marker layout's names.*--markers landmarks"):
+        build_from_registered(p)
