@@ -14,7 +14,9 @@ position lies within 2 mm of the scan surface:
   (projection of its registered offset), mapped back to its scan frame
 * marker_map: each non-neutral posture predicted from its scan's landmarks alone by the
   marker map of a face model built from the other postures (ridge alpha chosen by
-  leave-one-posture-out within those, ``marker_alpha='loo'``)
+  leave-one-posture-out within those, ``marker_alpha='loo'``); the scan's head pose is
+  found from the landmarks the other postures do not move
+  (:meth:`scans.facemodel.FaceModel.marker_pose`)
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from render.errors import AvstimError
-from scans.align import Similarity, procrustes, robust_procrustes
+from scans.align import Similarity, procrustes
 from scans.basis import build_face_model, deformation_modes
 from scans.intake import load_landmarks, load_scan
 from scans.nicp import NonRigidICP
@@ -168,7 +170,7 @@ def evaluate_subject(template, folder: Path, *, postures=None, nicp_factory=None
         fm = build_face_model(tmpl_like, dict(zip(lm_names, lm_idx)), {n: off[n][0] for n in others},
                               variance=basis_variance, min_marker_mm=0.5, alpha=marker_alpha)
         pts = np.stack([regs[name]["landmarks"]["points"][n] for n in fm.marker_names])
-        Tl, _ = robust_procrustes(pts, N[fm.marker_vertex], scale=False)
+        Tl = fm.marker_pose(pts)  # head pose from the markers the postures do not move
         offs = Tl.apply(pts) - N[fm.marker_vertex]
         wv = fm.weights_from_marker_offsets(offs[None])[0]
         pred = Tl.inverse_apply(fm.deform(wv))
