@@ -28,6 +28,15 @@ What did not help: uniform instead of cotangent weights (1.19), a point-to-point
 (1.01 / 1.01), the smoothness measured from an affine fit instead of the similarity-aligned
 reference (``affine_reference``: 1.01 / 1.10; it is what a global anisotropic stretch needs) or
 from a similarity fit (0.96 / 1.03).
+Curvature-descriptor correspondences did not help either: a point-to-point term (weight 0.1) to
+the scan vertex within 4 mm minimising |x - q|^2 + 0.25 |desc_t - desc_s|^2 (the template's
+descriptor on its rest shape: rank-normalised difference-of-Gaussian heights at 1-8 mm), on the
+30 % of vertices with the steepest descriptor gradient: sim01 / sim02 / sim03 0.955 / 0.998 / 1.100
+(without it: 0.971 / 0.982 / 1.115), hardly better than the same term to the plain closest
+vertex (0.957 / 1.007 / 1.127); pymeshlab's scale-dependent quadric curvatures (5, 8 mm) 0.950 /
+1.028, descriptors of the true shape 0.945 / 1.010 (weight 0.3). The template's descriptor matches
+the scan's as badly at the true point as at the current one (mean squared normal-score difference
+0.523 vs 0.526 for the 2-8 mm channel, sim01): the identity changes the curvature far more than a 1 mm slide.
 """
 
 from __future__ import annotations
