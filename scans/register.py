@@ -94,7 +94,8 @@ def static_anchor(start: np.ndarray, scan, landmark_start: np.ndarray, landmark_
     return target, w
 
 
-TEMPLATE_AXES = "template axes, mm, origin at the template's nose_bridge landmark (the scan's pose undone, the person's size kept)"
+TEMPLATE_AXES = ("template axes, mm, origin at the template's nose_bridge landmark (its own origin when it has none); "
+                 "the scan's pose undone, the person's size kept")
 
 
 def to_template_axes(vertices: np.ndarray, alignment: Similarity, landmarks: dict) -> tuple[np.ndarray, np.ndarray]:
