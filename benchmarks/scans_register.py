@@ -3,7 +3,9 @@
 Scan: scan-sim sim01/neutral remeshed by pymeshlab (isotropic explicit remeshing) to about
 50,000 vertices.  Prints the non-rigid registration time (``scans.register.register``,
 method 'nicp', default schedule, including the smooth-displacement stage of :mod:`scans.smooth`) and, as the named baseline measured in the same run, the
-rigid alignment (landmark Procrustes + trimmed ICP, method 'similarity'), with their ratio.
+rigid alignment (landmark Procrustes + trimmed ICP, method 'similarity'), with their ratio,
+and the same registration with every linear system factorised afresh (the solver before
+:class:`scans.nicp.SPDSequence` reused one factorisation per stage as a CG preconditioner).
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/scans_register.py [--target 50000]
 """
@@ -31,7 +33,7 @@ def main() -> int:
     import pymeshlab
 
     from scans.intake import load_landmarks, load_scan
-    from scans.nicp import NonRigidICP
+    from scans.nicp import NonRigidICP, SPDSequence
     from scans.register import register
     from scans.template import load_template
 
@@ -61,6 +63,12 @@ def main() -> int:
     t = time.perf_counter()
     reg = register(tpl, scan, lm, method="nicp")
     t_nicp = time.perf_counter() - t
+    SPDSequence.reuse = False  # baseline 2: every linear system factorised afresh
+    t = time.perf_counter()
+    reg_lu = register(tpl, scan, lm, method="nicp")
+    t_lu = time.perf_counter() - t
+    SPDSequence.reuse = True
+    diff = float(np.abs(reg.vertices - reg_lu.vertices).max())
     print(f"scan: {len(scan.vertices)} vertices, {len(scan.faces)} faces; template fit region "
           f"{int(tpl.fit_mask.sum())} of {len(tpl.vertices)} vertices; OMP_NUM_THREADS="
           f"{os.environ.get('OMP_NUM_THREADS', 'unset')}")
@@ -69,6 +77,9 @@ def main() -> int:
     print(f"non-rigid (optimal-step NICP, {len(NonRigidICP().stiffness)} stages{smooth}): "
           f"{t_nicp:.2f} s/scan")
     print(f"ratio nicp / rigid baseline: {t_nicp / max(t_rigid, 1e-9):.1f}x")
+    print(f"baseline non-rigid with every system factorised (SPDSequence.reuse = False): {t_lu:.2f} s/scan; "
+          f"speed-up of the factorisation-preconditioned CG: {t_lu / max(t_nicp, 1e-9):.2f}x; "
+          f"largest vertex difference {diff:.2e} mm")
     return 0
 
 

@@ -47,7 +47,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from render.errors import AvstimError
-from scans.nicp import _solve_spd, vertex_normals
+from scans.nicp import SPDSequence, vertex_normals
 
 log = logging.getLogger(__name__)
 
@@ -141,6 +141,7 @@ def bending_refine(V: np.ndarray, F: np.ndarray, scan, *, reference: np.ndarray,
     r3 = np.repeat(np.arange(n) * 3, 9) + np.tile(np.repeat(np.arange(3), 3), n)
     c3 = np.repeat(np.arange(n) * 3, 9) + np.tile(np.tile(np.arange(3), 3), n)
     ok = np.zeros(n, bool)
+    solver = SPDSequence()
     for it in range(int(n_iter)):
         nX = vertex_normals(X, F)
         d, j = tree.query(X)
@@ -152,7 +153,7 @@ def bending_refine(V: np.ndarray, F: np.ndarray, scan, *, reference: np.ndarray,
         rhs_d = (w * np.einsum("ij,ij->i", nq, scan.vertices[j]))[:, None] * nq
         A = Bb + Dm + iso
         rhs = base + rhs_d.ravel() + Lr.ravel()
-        Xn = _solve_spd(A, rhs[:, None])[:, 0].reshape(n, 3)
+        Xn = solver.solve(A, rhs[:, None], x0=X.reshape(-1, 1))[:, 0].reshape(n, 3)
         step = float(np.sqrt(((Xn - X) ** 2).sum(1).mean()))
         X = Xn
         log.debug("bending_refine it %d: %d/%d matched, rms step %.3f mm", it, ok.sum(), n, step)

@@ -126,3 +126,30 @@ def test_static_anchor_holds_only_what_did_not_move(tmp_path):
     nrm = V[upper] / np.linalg.norm(V[upper], axis=1, keepdims=True)
     tang = np.linalg.norm(d - np.einsum("ij,ij->i", d, nrm)[:, None] * nrm, axis=1)
     assert np.linalg.norm(d, axis=1).max() < 1.0 and np.median(tang) < 0.1
+
+
+def test_spd_sequence_matches_direct_solves_and_refactorises_when_cg_stalls():
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import spsolve
+
+    from scans.nicp import SPDSequence
+
+    rng = np.random.default_rng(0)
+    m = 400
+    L = sp.random(m, m, density=0.01, random_state=1)
+    base = (L @ L.T + sp.eye(m) * 0.5).tocsr()  # the stage's fixed part (stiffness)
+    solver = SPDSequence(rtol=1e-12)
+    x = None
+    for k in range(4):  # the data term's weights change a little between re-linearisations
+        A = base + sp.diags(rng.uniform(0.5, 1.5, m) * (rng.uniform(size=m) < 0.9))
+        b = rng.normal(size=(m, 3))
+        x = solver.solve(A, b, x0=x)
+        direct = np.stack([spsolve(A.tocsc(), b[:, j]) for j in range(3)], 1)
+        assert np.abs(x - direct).max() < 1e-8 * np.abs(direct).max()
+    assert solver.factorisations == 1 and solver.cg_iterations > 0
+    far = base * 50 + sp.eye(m)  # a different system: CG with the old factorisation cannot keep up
+    quick = SPDSequence(max_iter=2)
+    quick.solve(A, b)
+    y = quick.solve(far, b)
+    assert quick.factorisations == 2
+    assert np.abs(far @ y - b).max() < 1e-8 * np.abs(b).max()
