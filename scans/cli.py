@@ -70,7 +70,8 @@ def cmd_fit(args) -> int:
 
     tpl = _template(args)
     names, bar, step = _progress(args, args.scans)
-    out = fit_subject(tpl, args.scans, args.out, postures=names, nicp_factory=_nicp_factory(args), progress=step)
+    out = fit_subject(tpl, args.scans, args.out, postures=names, nicp_factory=_nicp_factory(args), progress=step,
+                      workers=args.workers)
     bar.close()
     print(f"wrote {out}: {len(names)} registered postures")
     return 0
@@ -81,7 +82,8 @@ def cmd_evaluate(args) -> int:
 
     tpl = _template(args)
     names, bar, step = _progress(args, args.scans)
-    res = evaluate_subject(tpl, args.scans, postures=names, nicp_factory=_nicp_factory(args), progress=step)
+    res = evaluate_subject(tpl, args.scans, postures=names, nicp_factory=_nicp_factory(args), progress=step,
+                           workers=args.workers)
     bar.close()
     write_json(Path(args.json), res)
     keys = ("registration_mean_mm", "registration_p95_mm", "rigid_only_mean_mm", "loo_basis_mean_mm",
@@ -131,6 +133,9 @@ def _template_args(p):
     p.add_argument("--fit-region", help="comma-separated geometry names of the template's regions.json to fit")
     p.add_argument("--postures", help="comma-separated subset of postures (neutral is always included)")
     p.add_argument("--fast", action="store_true", help="fewer non-rigid stages (quick checks, less accurate)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes for the postures after the neutral (independent once it is registered; "
+                        "default 1; on a cluster node give the cores you were allotted)")
 
 
 def register(subparsers):

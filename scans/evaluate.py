@@ -74,29 +74,98 @@ def posture_nicp() -> NonRigidICP:
                        bending_reference="start")
 
 
-def register_subject(template, folder: Path, *, postures=None, nicp_factory=None, progress=None) -> dict:
+def _register_one(template, folder: Path, name: str, nicp, scale: bool, start_vertices) -> dict:
+    scan = load_scan(folder / f"{name}.ply")
+    lm = load_landmarks(folder / f"{name}.landmarks.json", required=template.landmark_names)
+    reg = register(template, scan, lm, nicp=nicp, scale=scale, start_vertices=start_vertices)
+    return {"registration": reg, "scan": scan, "landmarks": lm}
+
+
+class _Relay(logging.Handler):
+    """Hands a worker's log record to this process's logger of the same name."""
+
+    def emit(self, record):
+        logging.getLogger(record.name).handle(record)
+
+
+def _worker_init(queue, level) -> None:
+    import logging.handlers
+
+    root = logging.getLogger()
+    root.handlers[:] = [logging.handlers.QueueHandler(queue)]
+    root.setLevel(level)
+
+
+_BLAS_THREADS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _in_processes(calls: list, workers: int, progress=None) -> list:
+    """Run [(function, args)] in ``workers`` fresh processes (spawn; one BLAS thread each unless
+    the environment says otherwise); results in the order of ``calls``.  Their log records are
+    handled by this process's loggers, so warnings about a scan reach the user as in a serial run."""
+    import logging.handlers
+    import multiprocessing as mp
+    import os
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    listener = logging.handlers.QueueListener(queue, _Relay())
+    saved = {k: os.environ.get(k) for k in _BLAS_THREADS}
+    for k in _BLAS_THREADS:
+        os.environ.setdefault(k, "1")
+    listener.start()
+    try:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
+                                 initargs=(queue, logging.getLogger().getEffectiveLevel())) as ex:
+            futures = {ex.submit(fn, *args): i for i, (fn, args) in enumerate(calls)}
+            out = [None] * len(calls)
+            for f in as_completed(futures):
+                out[futures[f]] = f.result()
+                if progress:
+                    progress(futures[f])
+        return out
+    finally:
+        listener.stop()
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def register_subject(template, folder: Path, *, postures=None, nicp_factory=None, progress=None,
+                     workers: int = 1) -> dict:
     """Register every posture; the neutral first (template -> scan, with scale, default
     :class:`NonRigidICP`), the others from the registered neutral (:func:`posture_nicp`, holding
-    the parts that did not move).  Returns {posture: dict(registration, scan, landmarks)}."""
+    the parts that did not move).  Returns {posture: dict(registration, scan, landmarks)}.
+
+    workers : processes for the postures after the neutral (they are independent of each other);
+        1 registers them here, one after the other.  The result does not depend on it (up to
+        floating-point summation order, ~1e-9 mm)."""
     folder = Path(folder)
     names = postures or subject_postures(folder)
     if names[0] != "neutral":
         names = ["neutral"] + [n for n in names if n != "neutral"]
-    out = {}
-    neutral_V = None
-    for name in names:
-        scan = load_scan(folder / f"{name}.ply")
-        lm = load_landmarks(folder / f"{name}.landmarks.json", required=template.landmark_names)
-        if nicp_factory:
-            nicp = nicp_factory()
-        else:
-            nicp = NonRigidICP() if neutral_V is None else posture_nicp()
-        reg = register(template, scan, lm, nicp=nicp, scale=neutral_V is None, start_vertices=neutral_V)
-        if neutral_V is None:
-            neutral_V = reg.vertices
-        out[name] = {"registration": reg, "scan": scan, "landmarks": lm}
-        if progress:
-            progress(name)
+    if int(workers) < 1:
+        raise AvstimError(f"workers={workers}: give 1 or more processes")
+    first = _register_one(template, folder, "neutral", nicp_factory() if nicp_factory else NonRigidICP(), True, None)
+    out = {"neutral": first}
+    if progress:
+        progress("neutral")
+    neutral_V = first["registration"].vertices
+    rest = names[1:]
+    calls = [(_register_one, (template, folder, n, nicp_factory() if nicp_factory else posture_nicp(), False,
+                              neutral_V)) for n in rest]
+    if int(workers) > 1 and len(rest) > 1:
+        done = _in_processes(calls, min(int(workers), len(rest)), progress=(lambda i: progress(rest[i])) if progress else None)
+    else:
+        done = []
+        for n, (fn, args) in zip(rest, calls):
+            done.append(fn(*args))
+            if progress:
+                progress(n)
+    out.update(zip(rest, done))
     return out
 
 
@@ -117,9 +186,10 @@ def _err(V, truth, sel):
 
 
 def evaluate_subject(template, folder: Path, *, postures=None, nicp_factory=None, face_region=None,
-                     progress=None, basis_variance: float = 0.999, marker_alpha="loo") -> dict:
+                     progress=None, basis_variance: float = 0.999, marker_alpha="loo", workers: int = 1) -> dict:
     folder = Path(folder)
-    regs = register_subject(template, folder, postures=postures, nicp_factory=nicp_factory, progress=progress)
+    regs = register_subject(template, folder, postures=postures, nicp_factory=nicp_factory, progress=progress,
+                            workers=workers)
     if face_region is None:
         face_region = template.info.get("face_region")
     face = np.flatnonzero(template.fit_mask) if face_region is None else np.asarray(face_region)

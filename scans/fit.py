@@ -26,8 +26,9 @@ from scans.register import TEMPLATE_AXES, to_template_axes
 REG_FORMAT = "avstim-registered/1"
 
 
-def fit_subject(template, folder, out, *, postures=None, nicp_factory=None, progress=None) -> Path:
-    regs = register_subject(template, Path(folder), postures=postures, nicp_factory=nicp_factory, progress=progress)
+def fit_subject(template, folder, out, *, postures=None, nicp_factory=None, progress=None, workers: int = 1) -> Path:
+    regs = register_subject(template, Path(folder), postures=postures, nicp_factory=nicp_factory, progress=progress,
+                            workers=workers)
     off = postures_in_neutral_frame(template, regs)
     N = regs["neutral"]["registration"].vertices
     names = list(regs)

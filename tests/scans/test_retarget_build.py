@@ -163,3 +163,40 @@ def test_build_speaker_markers_need_mapped_landmarks(tmp_path):
     p, _ = _registered(tmp_path)  # landmarks named m0..m9: nothing to align the speaker layout on
     with pytest.raises(AvstimError, match=r"reg.npz: place_markers: 0 of the marker layout's names.*--markers landmarks"):
         build_from_registered(p)
+
+
+def test_postures_in_worker_processes_match_the_serial_run_and_keep_warnings(tmp_path, caplog):
+    """register_subject(workers=2): the postures after the neutral in two spawned processes give
+    the serial result, and a warning a worker logs (a landmark off its scan) reaches this process."""
+    import logging
+
+    from scans.evaluate import register_subject
+    from scans.nicp import NonRigidICP
+    from scans.template import load_template
+    from tests.scans.conftest import face_like, write_ply
+
+    obj, tlm, subj, tV, lm = _subject(tmp_path)
+    R = Rotation.from_euler("xyz", [4, -3, 2], degrees=True).as_matrix()
+    sim = lambda X: 1.05 * np.asarray(X) @ R.T + [3.0, -2.0, 5.0]  # noqa: E731  (as in _subject)
+    _, tF = face_like(subdiv=3)
+    side = np.exp(-((tV[:, 0] - 40) ** 2 + tV[:, 1] ** 2) / 600)[:, None]
+    V = tV + side * [4.0, 0, 1.0]
+    write_ply(subj / "wide.ply", sim(V), tF)
+    pts = {n: sim(V[i]).tolist() for n, i in lm.items()}
+    pts["nose_bridge"] = (np.array(pts["nose_bridge"]) + [0, 0, 6.0]).tolist()  # 6 mm in front of the scan
+    (subj / "wide.landmarks.json").write_text(json.dumps({"landmarks": pts}))
+    tpl = load_template(obj, tlm, units="mm")
+    fast = lambda: NonRigidICP(stiffness=(50.0, 10.0, 2.0), max_dist_mm=(15.0, 6.0, 3.0), n_inner=1,  # noqa: E731
+                               backward_weight=0.0, bending=0.0)
+    serial = register_subject(tpl, subj, nicp_factory=fast)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        done = []
+        par = register_subject(tpl, subj, nicp_factory=fast, workers=2, progress=done.append)
+    assert list(par) == list(serial) == ["neutral", "open", "wide"] and sorted(done) == sorted(par)
+    for name in serial:
+        assert np.abs(par[name]["registration"].vertices - serial[name]["registration"].vertices).max() < 1e-6
+    assert any("wide.ply: landmarks off the scan surface" in r.getMessage() and "nose_bridge" in r.getMessage()
+               for r in caplog.records)
+    with pytest.raises(AvstimError, match="workers=0: give 1 or more processes"):
+        register_subject(tpl, subj, workers=0)
