@@ -120,10 +120,15 @@ def _in_processes(calls: list, workers: int, progress=None) -> list:
                                  initargs=(queue, logging.getLogger().getEffectiveLevel())) as ex:
             futures = {ex.submit(fn, *args): i for i, (fn, args) in enumerate(calls)}
             out = [None] * len(calls)
-            for f in as_completed(futures):
-                out[futures[f]] = f.result()
-                if progress:
-                    progress(futures[f])
+            try:
+                for f in as_completed(futures):
+                    out[futures[f]] = f.result()
+                    if progress:
+                        progress(futures[f])
+            except BaseException:  # a bad scan (or Ctrl-C): do not start the ones still waiting
+                for f in futures:
+                    f.cancel()
+                raise
         return out
     finally:
         listener.stop()

@@ -200,3 +200,16 @@ def test_postures_in_worker_processes_match_the_serial_run_and_keep_warnings(tmp
                for r in caplog.records)
     with pytest.raises(AvstimError, match="workers=0: give 1 or more processes"):
         register_subject(tpl, subj, workers=0)
+
+
+def test_a_bad_posture_in_a_worker_is_the_users_error(tmp_path):
+    from scans.evaluate import register_subject
+    from scans.template import load_template
+
+    obj, tlm, subj, tV, lm = _subject(tmp_path)
+    for name in ("b", "c"):
+        (subj / f"{name}.ply").write_text("")  # empty files
+        (subj / f"{name}.landmarks.json").write_text((subj / "open.landmarks.json").read_text())
+    tpl = load_template(obj, tlm, units="mm")
+    with pytest.raises(AvstimError, match=r"[bc]\.ply: .*empty"):
+        register_subject(tpl, subj, postures=["neutral", "b", "c"], workers=2)
