@@ -146,11 +146,11 @@ class FaceModel:
         corners) decide the head pose, those that move with the mouth and jaw barely count.
         Offsets ``T.apply(points) - marker_positions()`` then feed :meth:`weights_from_marker_offsets`.
 
-        On scan-sim (posture left out of the model, its noisy landmarks; sim01 / sim02 / sim03) the
-        marker map's mean error over the face falls from 1.87 / 1.89 / 2.10 mm with a robust
+        On scan-sim (posture left out of the model, its noisy landmarks; sim01 / sim02 / sim03)
+        the marker map's mean error over the face falls from 1.87 / 1.89 / 2.10 mm with a robust
         unweighted fit (moving lip and jaw landmarks rejected as outliers only when they moved
-        far) to 1.56 / 1.60 / 1.69 mm (motion_scale_mm 3: 1.58 / 1.60 / 1.70).  Built from sim01's true postures instead: 1.61
-        (robust) -> 1.05 mm, against 0.86 mm with the true head pose.
+        far) to 1.56 / 1.60 / 1.69 mm (motion_scale_mm 3: 1.58 / 1.60 / 1.70).  Built from sim01's
+        true postures instead: 1.61 (robust) -> 1.05 mm, against 0.86 mm with the true head pose.
         """
         from scans.align import procrustes
 

@@ -65,8 +65,10 @@ def build_from_registered(path, *, variance: float = 0.99, alpha="loo", markers:
         ``scans talk``; ``"landmarks"``: the template's landmark vertices (tracks are then
         retargeted by name and nearest marker at render time).
     """
-    if markers not in ("speaker", "landmarks"):
-        raise AvstimError(f"build_from_registered: markers={markers!r}; choose one of: speaker, landmarks")
+    from scans.retarget import MARKER_LAYOUTS, face_markers
+
+    if markers not in MARKER_LAYOUTS:
+        raise AvstimError(f"build_from_registered: markers={markers!r}; choose one of: {', '.join(MARKER_LAYOUTS)}")
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -91,16 +93,9 @@ def build_from_registered(path, *, variance: float = 0.99, alpha="loo", markers:
     prov.update({"registered_file": str(path), "markers": markers})
     if "frame" in d:
         prov["frame"] = str(d["frame"])
-    if markers == "speaker":
-        from scans.retarget import place_markers, speaker_layout
-
-        lnames, rest = speaker_layout()
-        skin = mesh.faces[mesh.face_part == part_names.index("skin")] if "skin" in part_names else mesh.faces
-        try:
-            mv, dist = place_markers(neutral, skin, {n: neutral[i] for n, i in mv.items()}, lnames, rest)
-        except AvstimError as exc:
-            raise AvstimError(f"{path}: {exc}") from None
-        prov["marker_placement_mm"] = {n: round(float(x), 2) for n, x in zip(mv, dist)}
+    mv, placement = face_markers(markers, neutral, mesh.faces, mesh.face_part, part_names, mv, where=str(path))
+    if placement is not None:
+        prov["marker_placement_mm"] = placement
     face = build_face_model(mesh, mv, postures, variance=variance, min_marker_mm=0.5, alpha=alpha, provenance=prov)
     if "uv" in d:
         face.uv = d["uv"].astype(np.float64)

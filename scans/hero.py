@@ -163,22 +163,16 @@ def talking_face(template, scan, landmarks: dict, template_postures: dict, *,
         face_part = template.face_part[keep]
         part_names = template.part_names
 
-    if markers == "speaker":
-        from scans.retarget import place_markers, speaker_layout
+    from scans.retarget import face_markers
 
-        names, rest = speaker_layout()
-        skin = _M.faces[_M.face_part == template.part_names.index("skin")] if "skin" in template.part_names else _M.faces
-        marker_vertex, dist = place_markers(V, skin, {n: V[i] for n, i in lm_v.items()}, names, rest)
-    elif markers == "landmarks":
-        marker_vertex, dist = dict(lm_v), None
-    else:
-        raise AvstimError(f"talking_face: markers={markers!r}; choose one of: speaker, landmarks")
+    marker_vertex, placement = face_markers(markers, V, _M.faces, _M.face_part, template.part_names, lm_v,
+                                            where=str(template.path))
     prov = dict(provenance or {})
     prov.update({"scan": str(scan.path), "template": str(template.path),
                  "posture_transfer": transfer or "deformation", "markers": markers,
                  "frame": TEMPLATE_AXES})
-    if dist is not None:
-        prov["marker_placement_mm"] = {n: round(float(x), 2) for n, x in zip(marker_vertex, dist)}
+    if placement is not None:
+        prov["marker_placement_mm"] = placement
     face = build_face_model(_M, marker_vertex, post, provenance=prov, min_marker_mm=0.5)
     wedge = getattr(template, "info", {}).get("wedge_uv")
     textured = scan.uv is not None and scan.texture is not None

@@ -80,9 +80,8 @@ class SPDSequence:
     diagonal pivots: 1.3 s instead of ``spsolve``'s 3.0 s with COLAMD on the 45k-unknown
     ICT-FaceKit system); the next ones are solved by conjugate gradients preconditioned with
     that factorisation and started from the previous solution, each column to a relative
-    residual of ``rtol``; if CG needs more than
-    ``max_iter`` iterations the current system is factorised instead and becomes the new
-    preconditioner.  One scan-sim neutral registration (sim01 / sim03): 29 factorisations took
+    residual of ``rtol``; if CG needs more than ``max_iter`` iterations the current system is
+    factorised instead and becomes the new preconditioner.  One scan-sim neutral registration (sim01 / sim03): 29 factorisations took
     37 s of its 44 s; now 6 factorisations and 352 / 328 CG iterations (about 5 per column and
     system), 19 / 18 s in all, mean error changed by 1e-7 / 4e-7 mm.
     """
@@ -98,6 +97,9 @@ class SPDSequence:
         self.factorisations = 0
         self.cg_iterations = 0
 
+    def _count(self, _x) -> None:
+        self.cg_iterations += 1
+
     def _factorise(self, A):
         self.lu = spla.splu(sp.csc_matrix(A), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                             options={"SymmetricMode": True})
@@ -111,15 +113,9 @@ class SPDSequence:
             A = sp.csr_matrix(A)
             out = np.empty_like(rhs)
             for k in range(rhs.shape[1]):
-                count = [0]
-
-                def step(_x, c=count):
-                    c[0] += 1
-
                 guess = None if x0 is None else np.asarray(x0, np.float64)[:, k]
                 x, info = spla.cg(A, rhs[:, k], x0=guess, rtol=self.rtol, atol=0.0, maxiter=self.max_iter, M=M,
-                                  callback=step)
-                self.cg_iterations += count[0]
+                                  callback=self._count)
                 if info != 0:
                     break
                 out[:, k] = x

@@ -133,3 +133,32 @@ def place_markers(vertices, faces, landmarks: dict, layout_names, layout_rest, *
         log.warning("place_markers: markers far from the face surface after alignment "
                                             "(%s): the face's proportions differ from the speaker's", ", ".join(far))
     return {n: int(skin[k]) for n, k in zip(names, j)}, d
+
+
+#: what a scan-built face's markers are: the recorded speaker's layout glued on, or the template's landmarks
+MARKER_LAYOUTS = ("speaker", "landmarks")
+
+
+def face_markers(markers: str, vertices, faces, face_part, part_names, landmark_vertex: dict, *,
+                 where: str = "") -> tuple[dict, dict | None]:
+    """The markers of a face fitted in a template's topology: ({marker name: vertex index},
+    {marker: placement distance mm} or None).
+
+    markers : ``"speaker"``: the shipped models' marker layout (:func:`speaker_layout`) glued onto
+        the skin (the ``skin`` part of face_part / part_names, else every face) by
+        :func:`place_markers`, aligned on the face's landmarks (landmark_vertex {name: vertex
+        index} into vertices (N, 3)); ``"landmarks"``: the landmark vertices themselves.
+    """
+    if markers not in MARKER_LAYOUTS:
+        raise AvstimError(f"{where or 'face markers'}: markers={markers!r}; choose one of: {', '.join(MARKER_LAYOUTS)}")
+    if markers == "landmarks":
+        return dict(landmark_vertex), None
+    V = np.asarray(vertices, np.float64)
+    faces = np.asarray(faces)
+    skin = faces[np.asarray(face_part) == list(part_names).index("skin")] if "skin" in part_names else faces
+    names, rest = speaker_layout()
+    try:
+        mv, dist = place_markers(V, skin, {n: V[i] for n, i in landmark_vertex.items()}, names, rest)
+    except AvstimError as exc:
+        raise AvstimError(f"{where}: {exc}" if where else str(exc)) from None
+    return mv, {n: round(float(x), 2) for n, x in zip(mv, dist)}
