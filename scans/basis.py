@@ -62,19 +62,8 @@ def _ridge(X: np.ndarray, Y: np.ndarray, alpha: float):
     return A, Y.mean(0) - A @ X.mean(0)
 
 
-def choose_alpha(P: np.ndarray, mv: np.ndarray, *, variance: float = 0.99, alphas=ALPHAS, seed: int = 0,
-                 n_samples: int = 2000) -> tuple[float, dict]:
-    """Ridge alpha of the marker map by leave-one-posture-out: for each posture, the modes and a
-    map are built from the others alone and predict it from its marker offsets (an unseen
-    posture, as a track will bring); the alpha with the smallest mean vertex error (mm) wins.
-    P (P, N, 3) offsets, mv (M,) marker vertices.  Returns (alpha, {alpha: mean error mm});
-    with fewer than 3 postures there is nothing to hold out and 1e-2 is returned."""
-    P = np.asarray(P, np.float64)
-    if P.ndim != 3 or P.shape[2] != 3:
-        raise AvstimError(f"choose_alpha: posture offsets {P.shape}; expected (P, N, 3)")
-    if len(P) < 3:
-        return 1e-2, {}
-    rng = np.random.default_rng(seed)
+def _loo_folds(P: np.ndarray, mv: np.ndarray, variance: float, rng, n_samples: int) -> list:
+    """Per posture p: (blended marker offsets X, mode weights Y, flat modes, P[p]) of the others."""
     folds = []
     for p in range(len(P)):
         others = P[np.delete(np.arange(len(P)), p)]
@@ -83,6 +72,27 @@ def choose_alpha(P: np.ndarray, mv: np.ndarray, *, variance: float = 0.99, alpha
         W = _blend_weights(rng, n_samples, len(others))
         folds.append((W @ others[:, mv].reshape(len(others), -1), W @ (others.reshape(len(others), -1) @ Mflat.T),
                       Mflat, P[p]))
+    return folds
+
+
+def _check_postures(P, what: str) -> np.ndarray:
+    P = np.asarray(P, np.float64)
+    if P.ndim != 3 or P.shape[2] != 3:
+        raise AvstimError(f"{what}: posture offsets {P.shape}; expected (P, N, 3)")
+    return P
+
+
+def choose_alpha(P: np.ndarray, mv: np.ndarray, *, variance: float = 0.99, alphas=ALPHAS, seed: int = 0,
+                 n_samples: int = 2000) -> tuple[float, dict]:
+    """Ridge alpha of the marker map by leave-one-posture-out: for each posture, the modes and a
+    map are built from the others alone and predict it from its marker offsets (an unseen
+    posture, as a track will bring); the alpha with the smallest mean vertex error (mm) wins.
+    P (P, N, 3) offsets, mv (M,) marker vertices.  Returns (alpha, {alpha: mean error mm});
+    with fewer than 3 postures there is nothing to hold out and 1e-2 is returned."""
+    P = _check_postures(P, "choose_alpha")
+    if len(P) < 3:
+        return 1e-2, {}
+    folds = _loo_folds(P, mv, variance, np.random.default_rng(seed), n_samples)
     scores = {}
     for a in alphas:
         errs = []
@@ -96,14 +106,65 @@ def choose_alpha(P: np.ndarray, mv: np.ndarray, *, variance: float = 0.99, alpha
     return best, scores
 
 
+FIELD_LENGTHS_MM = (4.0, 6.0, 8.0, 12.0, 16.0, 22.0, 30.0, 40.0)
+FIELD_SDS_MM = (0.25, 0.5, 1.0, 2.0, 4.0)
+
+
+def choose_field(P: np.ndarray, mv: np.ndarray, vertices: np.ndarray, faces: np.ndarray, *, alpha: float,
+                 noise_mm: float = 0.5, variance: float = 0.99, lengths=FIELD_LENGTHS_MM, sds=FIELD_SDS_MM,
+                 seed: int = 0, n_samples: int = 2000) -> tuple[np.ndarray | None, dict]:
+    """Marker residual field (:mod:`scans.markerfield`) by leave-one-posture-out, as
+    :func:`choose_alpha`: each posture is predicted by the modes and ridge map (``alpha``) of the
+    others from its marker offsets plus Gaussian noise of ``noise_mm`` per axis (seeded), with and
+    without the field; the (length, sd) with the smallest mean vertex error wins, or no field if
+    none beats the modes alone.
+
+    P (P, N, 3) offsets, mv (M,) marker vertices, vertices (N, 3) / faces (F, 3) the neutral
+    mesh.  Returns ([length, sd, noise] or None, {"none" | "length/sd": mean error mm}); None
+    with fewer than 3 postures."""
+    from scans.markerfield import gain_matrix, surface_covariance
+
+    P = _check_postures(P, "choose_field")
+    if not (np.isfinite(noise_mm) and noise_mm >= 0):
+        raise AvstimError(f"marker noise {noise_mm} mm: give the markers' per-axis measurement SD, >= 0 "
+                          "(e.g. --marker-noise 0.5)")
+    if len(P) < 3:
+        return None, {}
+    rng = np.random.default_rng(seed)
+    folds = _loo_folds(P, mv, variance, rng, n_samples)
+    cases = []
+    for X, Y, Mflat, target in folds:
+        A, b = _ridge(X, Y, alpha)
+        x = target[mv] + rng.normal(0.0, noise_mm, (len(mv), 3))
+        base = ((A @ x.ravel() + b) @ Mflat).reshape(-1, 3)
+        cases.append((base, x - base[mv], target))
+    scores = {"none": float(np.mean([np.linalg.norm(base - t, axis=1).mean() for base, _, t in cases]))}
+    for length in lengths:
+        C = surface_covariance(vertices, faces, mv, length_mm=length)
+        for sd in sds:
+            G = gain_matrix(C, mv, sd_mm=sd, noise_mm=noise_mm)
+            scores[f"{length:g}/{sd:g}"] = float(np.mean([np.linalg.norm(base + G @ r - t, axis=1).mean()
+                                                          for base, r, t in cases]))
+    best = min(scores, key=scores.get)
+    log.info("marker residual field %s by leave-one-posture-out (%.3f mm; modes alone %.3f mm)",
+             best, scores[best], scores["none"])
+    if best == "none":
+        return None, scores
+    length, sd = map(float, best.split("/"))
+    return np.array([length, sd, float(noise_mm)]), scores
+
+
 def build_face_model(template, marker_vertex: dict[str, int], postures: dict[str, np.ndarray], *,
                      variance: float = 0.99, alpha: float | str = 1e-2, n_samples: int = 4000,
-                     min_marker_mm: float = 1.0, seed: int = 0, provenance: dict | None = None) -> FaceModel:
+                     min_marker_mm: float = 1.0, seed: int = 0, provenance: dict | None = None,
+                     marker_field=None, marker_noise_mm: float = 0.5) -> FaceModel:
     """Face model from a template, named marker vertices and posture offsets (N, 3) mm.
 
     Postures that move no marker by ``min_marker_mm`` (eyes, brows, tongue) are left out:
     markers cannot drive them.  alpha: ridge penalty of the marker map, or 'loo' to choose it by
-    leave-one-posture-out (:func:`choose_alpha`).
+    leave-one-posture-out (:func:`choose_alpha`).  marker_field: None (the modes alone),
+    'loo' (a marker residual field chosen by :func:`choose_field` for markers measured with
+    ``marker_noise_mm`` per axis; none if it does not help) or [length, sd, noise] mm.
     """
     names = list(marker_vertex)
     mv = np.array([marker_vertex[n] for n in names])
@@ -123,6 +184,14 @@ def build_face_model(template, marker_vertex: dict[str, int], postures: dict[str
         if alpha != "loo":
             raise AvstimError(f"build_face_model: alpha={alpha!r}; pass a number or 'loo'")
         alpha, alpha_scores = choose_alpha(P, mv, variance=variance, seed=seed, n_samples=min(n_samples, 2000))
+    field_scores = None
+    if isinstance(marker_field, str):
+        if marker_field != "loo":
+            raise AvstimError(f"build_face_model: marker_field={marker_field!r}; pass None, 'loo' or "
+                              "[length, sd, noise] mm")
+        marker_field, field_scores = choose_field(P, mv, template.vertices, template.faces, alpha=alpha,
+                                                  noise_mm=marker_noise_mm, variance=variance, seed=seed,
+                                                  n_samples=min(n_samples, 2000))
     A, b = _ridge(markers, mode_w, alpha)
     resid = np.sqrt(((markers @ A.T + b - mode_w) ** 2).mean())
     log.info("face model: %d postures -> %d modes (%.1f%% variance), marker-map rms residual %.3g",
@@ -133,6 +202,11 @@ def build_face_model(template, marker_vertex: dict[str, int], postures: dict[str
                  "marker_map_alpha": float(alpha), "marker_map_rms": float(resid)})
     if alpha_scores is not None:
         prov["marker_map_alpha_loo_mm"] = alpha_scores
+    if field_scores is not None:
+        prov["marker_field_loo_mm"] = field_scores
+    if marker_field is not None:
+        prov["marker_field"] = [float(x) for x in marker_field]
     return FaceModel(vertices=template.vertices, faces=template.faces, face_part=template.face_part,
                      part_names=template.part_names, modes=modes, marker_vertex=mv, marker_names=names,
-                     marker_map=A, marker_map_bias=b, weight_limit=limit, provenance=prov)
+                     marker_map=A, marker_map_bias=b, weight_limit=limit, provenance=prov,
+                     marker_field=marker_field)

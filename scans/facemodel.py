@@ -8,7 +8,10 @@ GRID convention (+x toward the subject's right) is reflected in x on the way in
 
 Deformation (Kuratate et al. 1998): ``vertices = neutral + sum_k w_k * modes[k]`` with
 mode weights from marker offsets by a linear (ridge) map
-``w = marker_map @ (marker_offsets.ravel()) + marker_map_bias``.
+``w = marker_map @ (marker_offsets.ravel()) + marker_map_bias``.  A model may also carry a
+marker residual field (``marker_field`` = length, sd, noise in mm; :mod:`scans.markerfield`):
+the part of the marker offsets that the modes do not reproduce is then spread over the face,
+and a frame's weight vector is the K mode weights followed by that (M, 3) residual.
 """
 
 from __future__ import annotations
@@ -49,6 +52,8 @@ class FaceModel:
     marker_map : (K, 3M) float, marker_map_bias : (K,) float
     weight_limit : (K,) float  |w_k| is clipped to this (the range seen in the postures)
     provenance : dict
+    marker_field : (3,) float or None  length, sd, noise (mm) of the marker residual field
+        (:mod:`scans.markerfield`); None: the modes alone
     """
 
     vertices: np.ndarray
@@ -65,6 +70,7 @@ class FaceModel:
     uv: np.ndarray | None = None  # optional (N, 2) texture coordinates, v = 0 at the image's top row
     texture: str | None = None  # optional path of the albedo image (sRGB) the uv index into
     face_uv: np.ndarray | None = None  # optional (F, 3, 2) per-corner texture coordinates (UV seams kept), image-top
+    marker_field: np.ndarray | None = None  # optional (3,): length, sd, noise mm
 
     def __post_init__(self) -> None:
         self.vertices = np.asarray(self.vertices, dtype=np.float64)
@@ -81,6 +87,9 @@ class FaceModel:
             self.uv = np.asarray(self.uv, dtype=np.float64)
         if self.face_uv is not None:
             self.face_uv = np.asarray(self.face_uv, dtype=np.float64)
+        if self.marker_field is not None:
+            self.marker_field = np.asarray(self.marker_field, dtype=np.float64)
+        self._gain = None
         self.validate()
 
     def validate(self, where: str = "face model") -> None:
@@ -111,6 +120,10 @@ class FaceModel:
                                          or not np.isfinite(self.face_uv).all()):
             raise AvstimError(f"{where}: field 'face_uv' has shape {self.face_uv.shape} (or NaN); expected finite "
                               f"({self.faces.shape[0]}, 3, 2) texture coordinates per triangle corner")
+        mf = self.marker_field
+        if mf is not None and (mf.shape != (3,) or not np.isfinite(mf).all() or mf[0] <= 0 or mf[1] <= 0 or mf[2] < 0):
+            raise AvstimError(f"{where}: field 'marker_field' is {mf.tolist()}; expected [length, sd, noise] mm with "
+                              "length, sd > 0 and noise >= 0 — rebuild the face model with 'avstim scans build'")
         for name in ("vertices", "modes", "marker_map"):
             if not np.isfinite(getattr(self, name)).all():
                 raise AvstimError(f"{where}: field '{name}' holds NaN/inf; rebuild the face model")
@@ -123,14 +136,36 @@ class FaceModel:
         """(M, 3) neutral marker positions, mm."""
         return self.vertices[self.marker_vertex]
 
+    @property
+    def n_weights(self) -> int:
+        """Length of a frame's weight vector: K, plus 3M residual values with a marker field."""
+        return self.n_modes + (3 * len(self.marker_names) if self.marker_field is not None else 0)
+
     def weights_from_marker_offsets(self, offsets: np.ndarray) -> np.ndarray:
-        """Mode weights (T, K) from marker offsets (T, M, 3) mm in the model frame."""
+        """Weights (T, n_weights) from marker offsets (T, M, 3) mm in the model frame: the K mode
+        weights, then (with a marker field) the (M, 3) residual the modes leave, flattened."""
         offsets = np.asarray(offsets, dtype=np.float64)
         M = len(self.marker_names)
         if offsets.ndim != 3 or offsets.shape[1:] != (M, 3):
             raise AvstimError(f"marker offsets have shape {offsets.shape}; expected (T, {M}, 3)")
         w = offsets.reshape(len(offsets), -1) @ self.marker_map.T + self.marker_map_bias
-        return np.clip(w, -self.weight_limit, self.weight_limit)
+        w = np.clip(w, -self.weight_limit, self.weight_limit)
+        if self.marker_field is None:
+            return w
+        resid = offsets - np.tensordot(w, self.modes[:, self.marker_vertex], axes=1)
+        return np.concatenate([w, resid.reshape(len(w), -1)], axis=1)
+
+    def field_gain(self) -> np.ndarray | None:
+        """(N, M) gain of the marker residual field (computed once per model), None without one."""
+        if self.marker_field is None:
+            return None
+        if self._gain is None:
+            from scans.markerfield import marker_gain
+
+            length, sd, noise = self.marker_field
+            self._gain = marker_gain(self.vertices, self.faces, self.marker_vertex, length_mm=length, sd_mm=sd,
+                                     noise_mm=noise)
+        return self._gain
 
     def marker_motion(self) -> np.ndarray:
         """(M,) how far each marker moves over the model's range, mm: the RMS over modes of its
@@ -163,11 +198,16 @@ class FaceModel:
         return procrustes(P, self.marker_positions(), weights=w, scale=False)
 
     def deform(self, weights: np.ndarray) -> np.ndarray:
-        """Vertices (N, 3) for mode weights (K,)."""
+        """Vertices (N, 3) for mode weights (K,), or (n_weights,) with the marker residual."""
         weights = np.asarray(weights, dtype=np.float64)
-        if weights.shape != (self.n_modes,):
-            raise AvstimError(f"mode weights have shape {weights.shape}; expected ({self.n_modes},)")
-        return self.vertices + np.tensordot(weights, self.modes, axes=1)
+        K = self.n_modes
+        if weights.shape not in ((K,), (self.n_weights,)):
+            raise AvstimError(f"mode weights have shape {weights.shape}; expected ({K},)"
+                              + (f" or ({self.n_weights},) with the marker residual" if self.n_weights != K else ""))
+        v = self.vertices + np.tensordot(weights[:K], self.modes, axes=1)
+        if len(weights) > K:
+            v = v + self.field_gain() @ weights[K:].reshape(-1, 3)
+        return v
 
     # ------------------------------------------------------------------ files
     def save(self, path: str | os.PathLike) -> Path:
@@ -178,6 +218,8 @@ class FaceModel:
             extra["texture"] = np.array(str(self.texture))
         if self.face_uv is not None:
             extra["face_uv"] = self.face_uv.astype(np.float32)
+        if self.marker_field is not None:
+            extra["marker_field"] = self.marker_field
         return save_npz(path, dict(
             extra, format=np.array(FACE_FORMAT), vertices=self.vertices.astype(np.float32),
             faces=self.faces.astype(np.int32), face_part=self.face_part.astype(np.int8),
@@ -206,6 +248,6 @@ class FaceModel:
         try:
             return cls(**{k: d[k] for k in fields}, provenance=json.loads(str(d.get("provenance", "{}"))),
                        uv=d.get("uv"), texture=str(d["texture"]) if "texture" in d else None,
-                       face_uv=d.get("face_uv"))
+                       face_uv=d.get("face_uv"), marker_field=d.get("marker_field"))
         except AvstimError as exc:
             raise AvstimError(str(exc).replace("face model:", f"{path}:", 1)) from None
