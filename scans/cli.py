@@ -22,7 +22,9 @@ def cmd_build(args) -> int:
             from render.errors import AvstimError
 
             raise AvstimError("scans build --registered needs --out FACE.npz")
-        face = build_from_registered(args.registered, variance=args.variance, markers=args.markers)
+        face = build_from_registered(args.registered, variance=args.variance, markers=args.markers,
+                                     marker_field=None if args.marker_field == "off" else "loo",
+                                     marker_noise_mm=args.marker_noise)
         out = Path(args.out)
         face.save(out)
     else:
@@ -148,6 +150,12 @@ def register(subparsers):
     b.add_argument("--markers", default="speaker", choices=("speaker", "landmarks"),
                    help="with --registered: the face's markers, the recorded speaker's layout glued onto the "
                         "neutral (default; estimated tracks drive it) or the template's landmarks")
+    b.add_argument("--marker-field", default="loo", choices=("loo", "off"),
+                   help="with --registered: spread the marker motion the modes do not reproduce over the face "
+                        "(a geodesic Gaussian-process field chosen by leave-one-posture-out; default) or not")
+    b.add_argument("--marker-noise", type=float, default=0.5, metavar="MM",
+                   help="with --registered: per-axis SD of the markers' measurement noise the field allows for "
+                        "(default 0.5 mm)")
     b.set_defaults(func=cmd_build)
     f = sub.add_parser("fit", help="register a template to one subject's posture scans")
     _template_args(f)

@@ -16,7 +16,10 @@ position lies within 2 mm of the scan surface:
   marker map of a face model built from the other postures (ridge alpha chosen by
   leave-one-posture-out within those, ``marker_alpha='loo'``); the scan's head pose is
   found from the landmarks the other postures do not move
-  (:meth:`scans.facemodel.FaceModel.marker_pose`)
+  (:meth:`scans.facemodel.FaceModel.marker_pose`); what the modes leave at the landmarks is
+  spread over the face by the model's marker residual field (``marker_field='loo'``, chosen
+  within the other postures, :func:`scans.basis.choose_field`; ``None``: the modes alone)
+* marker_map_modes_only: the same prediction without the field (the modes alone), a baseline
 """
 
 from __future__ import annotations
@@ -191,7 +194,8 @@ def _err(V, truth, sel):
 
 
 def evaluate_subject(template, folder: Path, *, postures=None, nicp_factory=None, face_region=None,
-                     progress=None, basis_variance: float = 0.999, marker_alpha="loo", workers: int = 1) -> dict:
+                     progress=None, basis_variance: float = 0.999, marker_alpha="loo", marker_field="loo",
+                     workers: int = 1) -> dict:
     folder = Path(folder)
     regs = register_subject(template, folder, postures=postures, nicp_factory=nicp_factory, progress=progress,
                             workers=workers)
@@ -226,7 +230,7 @@ def evaluate_subject(template, folder: Path, *, postures=None, nicp_factory=None
     N = regs["neutral"]["registration"].vertices
     lm_names = template.landmark_names
     lm_idx = template.landmark_index
-    loo, mm = [], []
+    loo, mm, mm_modes = [], [], []
     others_all = [n for n in regs if n != "neutral"]
     for name in others_all:
         others = [n for n in others_all if n != name]
@@ -243,7 +247,8 @@ def evaluate_subject(template, folder: Path, *, postures=None, nicp_factory=None
         # marker map from the other postures; landmarks of this posture alone
         tmpl_like = _TemplateLike(N, template)
         fm = build_face_model(tmpl_like, dict(zip(lm_names, lm_idx)), {n: off[n][0] for n in others},
-                              variance=basis_variance, min_marker_mm=0.5, alpha=marker_alpha)
+                              variance=basis_variance, min_marker_mm=0.5, alpha=marker_alpha,
+                              marker_field=marker_field)
         pts = np.stack([regs[name]["landmarks"]["points"][n] for n in fm.marker_names])
         Tl = fm.marker_pose(pts)  # head pose from the markers the postures do not move
         offs = Tl.apply(pts) - N[fm.marker_vertex]
@@ -252,12 +257,17 @@ def evaluate_subject(template, folder: Path, *, postures=None, nicp_factory=None
         e2 = _err(pred, truth[name], sel[name])
         mm.append(e2)
         per[name]["marker_map_mean_mm"] = float(e2.mean())
+        e3 = _err(Tl.inverse_apply(fm.deform(wv[:fm.n_modes])), truth[name], sel[name])  # the modes alone
+        mm_modes.append(e3)
+        per[name]["marker_map_modes_only_mean_mm"] = float(e3.mean())
+        per[name]["marker_field"] = None if fm.marker_field is None else fm.marker_field.tolist()
     reg_all = np.concatenate(all_reg)
     res = {"subject": str(folder), "template": str(template.path), "postures": list(regs),
            "registration_mean_mm": float(reg_all.mean()), "registration_p95_mm": float(np.percentile(reg_all, 95)),
            "rigid_only_mean_mm": float(np.concatenate(all_rigid).mean()),
            "loo_basis_mean_mm": float(np.concatenate(loo).mean()) if loo else None,
            "marker_map_mean_mm": float(np.concatenate(mm).mean()) if mm else None,
+           "marker_map_modes_only_mean_mm": float(np.concatenate(mm_modes).mean()) if mm_modes else None,
            "per_posture": per,
            "metric": "per-vertex distance to the true position over template face-region vertices whose "
                      "true position lies within 2 mm of the scan surface (nearest scan vertex)"}

@@ -54,9 +54,13 @@ class _Mesh:
         self.vertices, self.faces, self.face_part, self.part_names = vertices, faces, face_part, part_names
 
 
-def build_from_registered(path, *, variance: float = 0.99, alpha="loo", markers: str = "speaker"):
+def build_from_registered(path, *, variance: float = 0.99, alpha="loo", markers: str = "speaker",
+                          marker_field="loo", marker_noise_mm: float = 0.5):
     """FaceModel from a registered-postures file; alpha: the marker map's ridge penalty, by
-    default chosen by leave-one-posture-out (:func:`scans.basis.choose_alpha`).
+    default chosen by leave-one-posture-out (:func:`scans.basis.choose_alpha`); marker_field:
+    by default a marker residual field chosen the same way for markers measured with
+    ``marker_noise_mm`` per axis (:func:`scans.basis.choose_field`; None: the modes alone), so
+    that marker motion the few scanned postures do not span still reaches the face.
 
     markers : ``"speaker"`` (default): the face's markers are the recorded speaker's layout (the
         GRID/OPTOTRAK names of the shipped estimation models) glued onto the registered neutral by
@@ -96,7 +100,8 @@ def build_from_registered(path, *, variance: float = 0.99, alpha="loo", markers:
     mv, placement = face_markers(markers, neutral, mesh.faces, mesh.face_part, part_names, mv, where=str(path))
     if placement is not None:
         prov["marker_placement_mm"] = placement
-    face = build_face_model(mesh, mv, postures, variance=variance, min_marker_mm=0.5, alpha=alpha, provenance=prov)
+    face = build_face_model(mesh, mv, postures, variance=variance, min_marker_mm=0.5, alpha=alpha, provenance=prov,
+                            marker_field=marker_field, marker_noise_mm=marker_noise_mm)
     if "uv" in d:
         face.uv = d["uv"].astype(np.float64)
     return face
