@@ -183,7 +183,7 @@ class FaceRenderer:
         self.spp = int(scene["spp"])
 
     def posed_vertices(self, weights: np.ndarray, pose: np.ndarray | None = None) -> np.ndarray:
-        """(N, 3) world vertices for mode weights (K,) and a head pose (6,)."""
+        """(N, 3) world vertices for weights (K,) or (n_weights,) (:meth:`FaceModel.deform`) and a head pose (6,)."""
         v = self.face.deform(weights)
         if pose is not None:
             R, t = pose_matrix(pose)

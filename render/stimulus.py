@@ -35,7 +35,7 @@ def _face_size(points: np.ndarray) -> float:
 
 
 def mode_weights(track, face: FaceModel) -> np.ndarray:
-    """(T, K) face-model weights from a track: the track's marker motion (offsets from its
+    """(T, n_weights) face-model weights from a track: the track's marker motion (offsets from its
     rest shape, the speaker's lips-closed posture, or its PCA mean when it has none),
     reflected into the model frame and scaled by relative face size, through the face
     model's marker map.  Markers are matched by name; a face whose markers carry another

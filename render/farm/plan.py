@@ -51,7 +51,7 @@ class Unit:
     id: str
     stimulus: str
     head: str
-    weights: np.ndarray  # (T, K)
+    weights: np.ndarray  # (T, n_weights): K mode weights (+ the marker residual with a marker field)
     poses: np.ndarray  # (T, 6)
     inputs_sha256: str = ""
     motion_source: str = ""  # where the face motion came from, job-relative (:func:`_motion_desc`)

@@ -71,7 +71,7 @@ def _renderer(face_path: str, face_sha: str, spec: dict, threads: int):
 def render_chunk(task: dict) -> dict:
     """Render frames ``task['frames']`` of one unit to ``task['frames_dir']`` (EXR, atomic).
 
-    task: unit, frames (n,) ints, weights (n, K), poses (n, 6), face_path, face_sha256,
+    task: unit, frames (n,) ints, weights (n, n_weights), poses (n, 6), face_path, face_sha256,
     scene (spec dict), frames_dir, fps, inputs_sha256, threads.
     Returns the written frames [(i, path, sha256)] and timings.
     """
