@@ -125,9 +125,9 @@ def choose_field(P: np.ndarray, mv: np.ndarray, vertices: np.ndarray, faces: np.
     from scans.markerfield import gain_matrix, surface_covariance
 
     P = _check_postures(P, "choose_field")
-    if not (np.isfinite(noise_mm) and noise_mm >= 0):
-        raise AvstimError(f"marker noise {noise_mm} mm: give the markers' per-axis measurement SD, >= 0 "
-                          "(e.g. --marker-noise 0.5)")
+    if not (np.isfinite(noise_mm) and noise_mm > 0):
+        raise AvstimError(f"marker noise {noise_mm} mm: give the markers' per-axis measurement SD, > 0 "
+                          "(markers are never exact; e.g. --marker-noise 0.5)")
     if len(P) < 3:
         return None, {}
     rng = np.random.default_rng(seed)
@@ -185,6 +185,12 @@ def build_face_model(template, marker_vertex: dict[str, int], postures: dict[str
             raise AvstimError(f"build_face_model: alpha={alpha!r}; pass a number or 'loo'")
         alpha, alpha_scores = choose_alpha(P, mv, variance=variance, seed=seed, n_samples=min(n_samples, 2000))
     field_scores = None
+    if marker_field is not None and not isinstance(marker_field, str):
+        try:
+            marker_field = np.asarray(marker_field, np.float64).reshape(3)
+        except (TypeError, ValueError):
+            raise AvstimError(f"build_face_model: marker_field={marker_field!r}; pass None, 'loo' or "
+                              "[length, sd, noise] mm") from None
     if isinstance(marker_field, str):
         if marker_field != "loo":
             raise AvstimError(f"build_face_model: marker_field={marker_field!r}; pass None, 'loo' or "

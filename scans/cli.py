@@ -152,7 +152,7 @@ def register(subparsers):
                         "neutral (default; estimated tracks drive it) or the template's landmarks")
     b.add_argument("--marker-field", default="loo", choices=("loo", "off"),
                    help="with --registered: spread the marker motion the modes do not reproduce over the face "
-                        "(a geodesic Gaussian-process field chosen by leave-one-posture-out; default) or not")
+                        "(Gaussian-process regression over the surface, chosen by leave-one-posture-out; default) or not")
     b.add_argument("--marker-noise", type=float, default=0.5, metavar="MM",
                    help="with --registered: per-axis SD of the markers' measurement noise the field allows for "
                         "(default 0.5 mm)")

@@ -121,9 +121,14 @@ class FaceModel:
             raise AvstimError(f"{where}: field 'face_uv' has shape {self.face_uv.shape} (or NaN); expected finite "
                               f"({self.faces.shape[0]}, 3, 2) texture coordinates per triangle corner")
         mf = self.marker_field
-        if mf is not None and (mf.shape != (3,) or not np.isfinite(mf).all() or mf[0] <= 0 or mf[1] <= 0 or mf[2] < 0):
-            raise AvstimError(f"{where}: field 'marker_field' is {mf.tolist()}; expected [length, sd, noise] mm with "
-                              "length, sd > 0 and noise >= 0 — rebuild the face model with 'avstim scans build'")
+        if mf is not None:
+            if mf.shape != (3,) or not np.isfinite(mf).all() or not (0 < mf[0] <= 1e3) or mf[1] <= 0 or mf[2] <= 0:
+                raise AvstimError(f"{where}: field 'marker_field' is {mf.tolist()}; expected [length, sd, noise] mm "
+                                  "with 0 < length <= 1000, sd > 0 and noise > 0 (markers are never exact) — rebuild "
+                                  "the face model with 'avstim scans build'")
+            if M == 0 or self.marker_vertex.min() < 0:
+                raise AvstimError(f"{where}: field 'marker_field' needs markers on the mesh; 'marker_vertex' has "
+                                  f"{M} entries (min {self.marker_vertex.min() if M else None}) — rebuild the face model")
         for name in ("vertices", "modes", "marker_map"):
             if not np.isfinite(getattr(self, name)).all():
                 raise AvstimError(f"{where}: field '{name}' holds NaN/inf; rebuild the face model")
@@ -153,19 +158,32 @@ class FaceModel:
         if self.marker_field is None:
             return w
         resid = offsets - np.tensordot(w, self.modes[:, self.marker_vertex], axes=1)
+        # as the mode weights are clipped to the postures' range, a residual is clipped to the
+        # largest motion the postures give any marker: a marker glitch cannot pull the mesh
+        # arbitrarily far, a posture beyond the scanned ones still can be followed
+        limit = self.residual_limit()
+        norm = np.linalg.norm(resid, axis=2, keepdims=True)
+        resid = resid * np.minimum(1.0, limit / np.maximum(norm, 1e-12))
         return np.concatenate([w, resid.reshape(len(w), -1)], axis=1)
+
+    def residual_limit(self) -> float:
+        """Length (mm) a marker residual is clipped to: the largest :meth:`marker_motion`."""
+        return float(self.marker_motion().max()) if len(self.marker_names) else 0.0
 
     def field_gain(self) -> np.ndarray | None:
         """(N, M) gain of the marker residual field (computed once per model), None without one."""
         if self.marker_field is None:
             return None
-        if self._gain is None:
+        # rebuilt when the field, the markers or the mesh arrays are replaced
+        key = (np.asarray(self.marker_field, np.float64).tobytes(), np.asarray(self.marker_vertex).tobytes(),
+               id(self.vertices), id(self.faces))
+        if self._gain is None or self._gain[0] != key:
             from scans.markerfield import marker_gain
 
-            length, sd, noise = self.marker_field
-            self._gain = marker_gain(self.vertices, self.faces, self.marker_vertex, length_mm=length, sd_mm=sd,
-                                     noise_mm=noise)
-        return self._gain
+            length, sd, noise = np.asarray(self.marker_field, np.float64)
+            self._gain = (key, marker_gain(self.vertices, self.faces, self.marker_vertex, length_mm=length,
+                                           sd_mm=sd, noise_mm=noise))
+        return self._gain[1]
 
     def marker_motion(self) -> np.ndarray:
         """(M,) how far each marker moves over the model's range, mm: the RMS over modes of its
@@ -203,7 +221,9 @@ class FaceModel:
         K = self.n_modes
         if weights.shape not in ((K,), (self.n_weights,)):
             raise AvstimError(f"mode weights have shape {weights.shape}; expected ({K},)"
-                              + (f" or ({self.n_weights},) with the marker residual" if self.n_weights != K else ""))
+                              + (f" or ({self.n_weights},) with the marker residual" if self.n_weights != K else "")
+                              + " — weights come from the face model that renders them "
+                              "(FaceModel.weights_from_marker_offsets); were these made for another face model?")
         v = self.vertices + np.tensordot(weights[:K], self.modes, axes=1)
         if len(weights) > K:
             v = v + self.field_gain() @ weights[K:].reshape(-1, 3)

@@ -18,9 +18,10 @@ approach", J. R. Stat. Soc. B 73(4), Eq. 10 with alpha = 2):
     C = A^-1 M A^-1,  A = kappa^2 M + S,  kappa = 1 / length  (correlation ~0.1 at 2.8 lengths)
 
 with M the lumped vertex areas and S the cotangent stiffness matrix
-(:func:`scans.smooth.cotangent_laplacian`); its columns at the M marker vertices take one
-sparse factorisation and 2M solves, scaled so that the mean prior variance at the markers
-is 1.  On the surface means that the upper and lower lip, close in space but apart across
+(:func:`scans.smooth.cotangent_laplacian`, cotangents clipped to [0, 5] so that S is
+positive semidefinite on any mesh); its columns at the M marker vertices take one sparse
+factorisation and 2M solves, scaled so that the median prior variance at the markers is 1
+(near the mesh's borders it is up to ~1.5: the finite-element field's Neumann boundary).  On the surface means that the upper and lower lip, close in space but apart across
 the mouth opening, do not drag each other along.  A Gaussian kernel of the geodesic
 distance would do that too, but is not positive definite in general: on the MakeHuman
 face's markers (three on the chin 6 mm apart) it had negative eigenvalues and the field
@@ -65,13 +66,26 @@ def surface_covariance(vertices: np.ndarray, faces: np.ndarray, sources: np.ndar
         raise AvstimError(f"surface_covariance: sources must be 1 or more vertex indices in [0, {len(V)})")
     if not (np.isfinite(length_mm) and length_mm > 0):
         raise AvstimError(f"marker field: length {length_mm} mm; it must be > 0")
-    L, area = cotangent_laplacian(V, F)
+    lone = np.setdiff1d(src, F.ravel())
+    if len(lone):
+        raise AvstimError(f"marker field: marker vertices {lone.tolist()} lie in no triangle; put the markers on "
+                          "the face's surface (or build the face model without a marker field)")
+    # cotangents clipped to [0, 5]: non-negative edge weights, so S is positive semidefinite and
+    # A positive definite even on meshes with slivers or folds (a negative clipped cotangent can
+    # make A singular at some lengths)
+    L, area = cotangent_laplacian(V, F, cot_range=(0.0, 5.0))
     A = sp.diags(area / float(length_mm) ** 2) - L  # kappa^2 M + S, S = -L
-    lu = splu(A.tocsc())
+    try:
+        lu = splu(A.tocsc())
+    except RuntimeError as exc:  # singular: cannot happen with positive areas, but say what it is
+        raise AvstimError(f"marker field: the surface covariance system is singular ({exc}); check the face "
+                          "mesh for degenerate triangles or build the face model without a marker field") from None
     E = np.zeros((len(V), len(src)))
     E[src, np.arange(len(src))] = 1.0
     C = lu.solve(area[:, None] * lu.solve(E))
-    return C / C[src, np.arange(len(src))].mean()
+    # median, not mean: one marker on a tiny mesh piece (huge prior variance) must not scale the
+    # others' field down to nothing
+    return C / np.median(C[src, np.arange(len(src))])
 
 
 def gain_matrix(cov: np.ndarray, sources: np.ndarray, *, sd_mm: float, noise_mm: float) -> np.ndarray:

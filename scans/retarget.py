@@ -70,7 +70,7 @@ def retarget_offsets(src_offsets, src_neutral, src_names, dst_neutral, dst_names
 
 
 def retarget_to_face(src_markers, src_neutral, src_names, face, *, name_map=None) -> np.ndarray:
-    """(T, K) mode weights of FaceModel ``face`` from source marker positions (T, M_src, 3)."""
+    """(T, n_weights) weights of FaceModel ``face`` from source marker positions (T, M_src, 3)."""
     P = np.asarray(src_markers, np.float64)
     off = retarget_offsets(P - np.asarray(src_neutral, np.float64)[None], src_neutral, src_names,
                            face.marker_positions(), face.marker_names, name_map=name_map)

@@ -52,10 +52,13 @@ from scans.nicp import SPDSequence, vertex_normals
 log = logging.getLogger(__name__)
 
 
-def cotangent_laplacian(V: np.ndarray, F: np.ndarray, *, uniform: bool = False) -> tuple[sp.csr_matrix, np.ndarray]:
-    """(L (n, n) symmetric, rows summing to 0, negative semidefinite; areas (n,) lumped barycentric
-    vertex areas) of the triangle mesh V (n, 3), F (F, 3).  Cotangents clipped to [-5, 5] against
-    slivers; vertices in no triangle get area 1 (their rows are empty)."""
+def cotangent_laplacian(V: np.ndarray, F: np.ndarray, *, uniform: bool = False,
+                        cot_range: tuple[float, float] = (-5.0, 5.0)) -> tuple[sp.csr_matrix, np.ndarray]:
+    """(L (n, n) symmetric, rows summing to 0; areas (n,) lumped barycentric vertex areas) of the
+    triangle mesh V (n, 3), F (F, 3).  Cotangents clipped to ``cot_range`` against slivers; with
+    the default [-5, 5] a sliver's clipped element can make L indefinite, with a lower bound
+    >= 0 every edge weight is >= 0 and L is negative semidefinite whatever the mesh.  Vertices in
+    no triangle get area 1 (their rows are empty)."""
     V = np.asarray(V, np.float64)
     F = np.asarray(F, np.int64)
     n = len(V)
@@ -64,7 +67,7 @@ def cotangent_laplacian(V: np.ndarray, F: np.ndarray, *, uniform: bool = False) 
         i, j, o = F[:, (k + 1) % 3], F[:, (k + 2) % 3], F[:, k]
         u, v = V[i] - V[o], V[j] - V[o]
         cot = np.einsum("ij,ij->i", u, v) / np.maximum(np.linalg.norm(np.cross(u, v), axis=1), 1e-12)
-        w = np.full(len(F), 0.5) if uniform else 0.5 * np.clip(cot, -5.0, 5.0)
+        w = np.full(len(F), 0.5) if uniform else 0.5 * np.clip(cot, *cot_range)
         rows += [i, j]
         cols += [j, i]
         vals += [w, w]

@@ -34,12 +34,125 @@ def test_surface_covariance_is_positive_definite_and_decays_with_distance():
     Cmm = C[src]
     np.testing.assert_allclose(Cmm, Cmm.T, atol=1e-9 * np.abs(Cmm).max())
     assert np.linalg.eigvalsh(Cmm).min() > 0
-    assert np.mean(np.diag(Cmm)) == pytest.approx(1.0)
+    assert np.median(np.diag(Cmm)) == pytest.approx(1.0)
     C4 = surface_covariance(V, F, src[:1], length_mm=4.0)
     row = C4[20 * 41 + np.arange(20, 41), 0]  # along +x from the centre to the border
     assert np.all(np.diff(row) < 0) and row[-1] < 0.05 * row[0]  # range ~ 2.8 lengths (Matérn 1)
     with pytest.raises(AvstimError, match="length -1"):
         surface_covariance(V, F, src, length_mm=-1.0)
+
+
+def test_surface_covariance_matches_the_continuous_matern_field():
+    """Far from the border the FE field is the Matérn (nu = 1) field of range parameter
+    kappa = 1/length: correlation (kappa d) K1(kappa d), 0.602 at one length, 0.280 at two."""
+    from scipy.special import k1
+
+    V, F = _grid(101, 101, step=0.5)  # 50 mm square, source in the middle: 6 lengths to the border
+    src = np.array([50 * 101 + 50])
+    C = surface_covariance(V, F, src, length_mm=4.0)
+    for d in (4.0, 8.0):
+        for v in (50 * 101 + 50 + int(d / 0.5), (50 + int(d / 0.5)) * 101 + 50):  # along x and y
+            assert C[v, 0] == pytest.approx(d / 4.0 * k1(d / 4.0), abs=0.03)
+
+
+def test_surface_covariance_does_not_depend_on_the_mesh_density():
+    """The mass matrix makes the field a property of the surface: on a grid whose spacing is 0.5 mm
+    left of the source and 1 mm right of it, the correlation 6 mm away is the same both sides."""
+    xs = np.concatenate([np.arange(-20.0, 0.0, 0.5), np.arange(0.0, 21.0, 1.0)])
+    ys = np.arange(-15.0, 16.0, 1.0)
+    X, Y = np.meshgrid(xs, ys)
+    V = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], 1)
+    nx = len(xs)
+    F = []
+    for j in range(len(ys) - 1):
+        for i in range(nx - 1):
+            a, b, c, d = j * nx + i, j * nx + i + 1, (j + 1) * nx + i, (j + 1) * nx + i + 1
+            F += [[a, b, d], [a, d, c]]
+    row = 15 * nx
+    src = np.array([row + int(np.flatnonzero(xs == 0.0)[0])])
+    C = surface_covariance(V, np.array(F), src, length_mm=3.0)
+    left = C[row + int(np.flatnonzero(xs == -6.0)[0]), 0]
+    right = C[row + int(np.flatnonzero(xs == 6.0)[0]), 0]
+    assert left == pytest.approx(right, rel=0.1)
+
+
+def test_single_marker_gain_is_the_closed_form():
+    """One marker, prior variance 1 there: gain sd^2 / (sd^2 + noise^2) at the marker, and the
+    same ratio times the correlation elsewhere."""
+    V, F = _grid(31, 31)
+    src = np.array([15 * 31 + 15])
+    C = surface_covariance(V, F, src, length_mm=5.0)
+    assert C[src[0], 0] == pytest.approx(1.0)
+    for sd, noise in ((2.0, 0.5), (0.5, 1.0), (1.0, 0.3)):
+        G = gain_matrix(C, src, sd_mm=sd, noise_mm=noise)
+        ratio = sd ** 2 / (sd ** 2 + noise ** 2)
+        assert G[src[0], 0] == pytest.approx(ratio, rel=1e-6)
+        np.testing.assert_allclose(G[:, 0], ratio * C[:, 0], rtol=1e-6)
+
+
+def test_slivers_and_odd_markers_do_not_blow_the_field_up():
+    """A quad folded almost flat (two corners 0.08 mm off the diagonal: clipped negative
+    cotangents made the stiffness indefinite) and a marker on a separate tiny piece: the gain
+    stays within [0, 1] and the normal markers keep their field."""
+    V, F = _grid(21, 21)
+    q = 10 * 21 + 10  # quad (10, 10)-(11, 11): move corners b and c onto the diagonal
+    V[q + 1, :2] = [10.5 + 0.0785 / np.sqrt(2), 10.5 - 0.0785 / np.sqrt(2)]
+    V[q + 21, :2] = [10.5 - 0.0785 / np.sqrt(2), 10.5 + 0.0785 / np.sqrt(2)]
+    piece = np.array([[0.0, 0.0, 50.0], [0.5, 0.0, 50.0], [0.0, 0.5, 50.0]])  # a 0.125 mm^2 speck
+    V2 = np.vstack([V, piece])
+    F2 = np.vstack([F, len(V) + np.array([[0, 1, 2]])])
+    Vc, _ = _grid(21, 21)
+    Vc2 = np.vstack([Vc, piece])
+    src = np.array([5 * 21 + 5, 10 * 21 + 10, 15 * 21 + 15, len(V)])
+    for length in (4.0, 6.0, 7.0, 8.0, 12.0):
+        G = marker_gain(V2, F2, src, length_mm=length, sd_mm=2.0, noise_mm=0.5)
+        assert np.abs(G).max() < 1.1, length  # kriging weights: some slightly negative, none large
+        clean = marker_gain(Vc2, F2, src, length_mm=length, sd_mm=2.0, noise_mm=0.5)  # no sliver, same speck
+        assert np.abs(G[src] - clean[src]).max() < 0.1, length  # the sliver changes the field only locally
+        assert np.diag(G[src[:3], :3]).min() > 0.5, length  # the speck does not switch the others off
+    with pytest.raises(AvstimError, match=r"marker vertices \[441\] lie in no triangle"):
+        marker_gain(np.vstack([V, [[0, 0, 9.0]]]), F, np.array([0, len(V)]), length_mm=4.0, sd_mm=1.0, noise_mm=0.5)
+
+
+def test_residual_is_what_the_clipped_modes_leave_and_is_limited(tmp_path):
+    rng = np.random.default_rng(6)
+    V, F = _grid(21, 21)
+    post = _bump_postures(V, [(5, 5), (15, 5), (10, 15)], rng, width=3.0)
+    mv = {f"m{k}": v for k, v in enumerate(range(0, 441, 37))}
+    mvi = np.array(list(mv.values()))
+    face = build_face_model(_Mesh(V, F), mv, post, alpha=1e-2, marker_field=[6.0, 1.0, 0.2])
+    K = face.n_modes
+    off = 1.5 * post["p1"][mvi][None]  # beyond the posture: the mode weights clip
+    w = face.weights_from_marker_offsets(off)[0]
+    raw = off.reshape(1, -1) @ face.marker_map.T + face.marker_map_bias
+    assert np.any(np.abs(raw[0]) > face.weight_limit)
+    np.testing.assert_allclose(w[:K], np.clip(raw[0], -face.weight_limit, face.weight_limit))
+    want = off[0] - np.tensordot(w[:K], face.modes[:, mvi], axes=1)
+    limit = face.residual_limit()
+    assert limit == pytest.approx(face.marker_motion().max()) and limit > 0
+    n = np.linalg.norm(want, axis=1)
+    assert n.max() < limit  # within the limit: the residual itself
+    np.testing.assert_allclose(w[K:].reshape(-1, 3), want, atol=1e-9)
+    glitch = np.zeros((1, len(mv), 3))
+    glitch[0, 4] = [0.0, 0.0, 10 * limit]  # one marker far off
+    r = face.weights_from_marker_offsets(glitch)[0, K:].reshape(-1, 3)
+    assert np.linalg.norm(r[4]) == pytest.approx(limit)
+    wg = face.weights_from_marker_offsets(glitch)[0]
+    assert np.abs(face.deform(wg) - face.deform(wg[:K])).max() <= 1.1 * limit  # the field's part stays bounded
+
+
+def test_gain_follows_a_replaced_field():
+    rng = np.random.default_rng(7)
+    V, F = _grid(21, 21)
+    post = _bump_postures(V, [(5, 5), (15, 5), (10, 15)], rng, width=3.0)
+    mv = {f"m{k}": v for k, v in enumerate(range(0, 441, 37))}
+    face = build_face_model(_Mesh(V, F), mv, post, alpha=1e-2, marker_field=[6.0, 1.0, 0.2])
+    g1 = face.field_gain()
+    assert face.field_gain() is g1  # cached
+    face.marker_field = np.array([3.0, 1.0, 0.2])
+    g2 = face.field_gain()
+    assert not np.allclose(g1, g2)
+    np.testing.assert_allclose(g2, marker_gain(V, F, face.marker_vertex, length_mm=3.0, sd_mm=1.0, noise_mm=0.2))
 
 
 def test_gain_interpolates_without_noise_and_shrinks_with_it():
@@ -138,7 +251,10 @@ def test_field_round_trips_through_the_file(tmp_path):
 @pytest.mark.parametrize("kwargs, match", [
     (dict(marker_field="gp"), "marker_field='gp'"),
     (dict(marker_field=[6.0, 0.0, 0.2]), "field 'marker_field'"),
-    (dict(marker_field=[6.0, 1.0]), "field 'marker_field'"),
+    (dict(marker_field=[6.0, 1.0]), r"marker_field=\[6.0, 1.0\]; pass None, 'loo'"),
+    (dict(marker_field=12.0), "marker_field=12.0; pass None"),
+    (dict(marker_field=[6.0, 1.0, 0.0]), r"noise > 0 \(markers are never exact\)"),
+    (dict(marker_field="loo", marker_noise_mm=0.0), r"marker noise 0.0 mm.*> 0"),
 ])
 def test_bad_field_settings(kwargs, match):
     rng = np.random.default_rng(3)
