@@ -21,22 +21,28 @@ with M the lumped vertex areas and S the cotangent stiffness matrix
 (:func:`scans.smooth.cotangent_laplacian`, cotangents clipped to [0, 5] so that S is
 positive semidefinite on any mesh); its columns at the M marker vertices take one sparse
 factorisation and 2M solves, scaled so that the median prior variance at the markers is 1
-(near the mesh's borders it is up to ~1.5: the finite-element field's Neumann boundary).  On the surface means that the upper and lower lip, close in space but apart across
-the mouth opening, do not drag each other along.  A Gaussian kernel of the geodesic
-distance would do that too, but is not positive definite in general: on the MakeHuman
-face's markers (three on the chin 6 mm apart) it had negative eigenvalues and the field
-overshot the markers by 1-2 mm; C is positive definite by construction.  ``noise`` is the
-per-axis SD of the marker measurements, so the field does not chase the markers' own
-noise.  The three numbers (length, sd, noise) are chosen per face model by
-leave-one-posture-out (:func:`scans.basis.choose_field`); the gain is rebuilt from them and
-the neutral mesh whenever a model is loaded (it is not stored).
+(near the mesh's borders it is up to ~1.5: the finite-element field's Neumann boundary).
+
+On the surface means that the upper and lower lip, close in space but apart across the mouth
+opening, do not drag each other along.  A Gaussian kernel of the geodesic distance would do
+that too, but is not positive definite in general: on the MakeHuman face's markers (three
+on the chin 6 mm apart) it had negative eigenvalues and the field overshot the markers by
+1-2 mm; C is positive definite by construction.  ``noise`` is the per-axis SD of the marker
+measurements, so the field does not chase the markers' own noise.  The three numbers
+(length, sd, noise) are chosen per face model by leave-one-posture-out
+(:func:`scans.basis.choose_field`); the gain is built from them and the neutral mesh at the
+first :meth:`scans.facemodel.FaceModel.deform` (it is not stored), and each marker's
+residual is clipped to the largest motion the modes give any marker
+(:meth:`~scans.facemodel.FaceModel.residual_limit`).
 
 On scan-sim (each posture left out of a model of the other postures and predicted from its
-noisy landmarks; sim01 / sim02 / sim03) the marker map's mean error falls from 1.56 / 1.59 /
-1.69 mm with the modes alone to 1.26 / 1.33 / 1.43 mm (chosen: length 12 mm, sd 1-4 mm,
-noise 0.5 mm).  The Gaussian kernel of the geodesic distance gave 1.28 / 1.35 / 1.45, of the
-Euclidean distance 1.31 on sim01.  The assumed noise barely matters: 0.3 / 0.5 / 0.8 mm per
-axis gave 1.450 / 1.447 / 1.456 on sim03 (geodesic kernel).
+noisy landmarks; sim01 / sim02 / sim03; ``avstim scans evaluate``) the marker map's mean
+error falls from 1.56 / 1.59 / 1.69 mm with the modes alone to 1.26 / 1.34 / 1.43 mm
+(chosen: length 12 mm, sd 1-4 mm, noise 0.5 mm); the largest gain is the jaw opening,
+beyond the other postures' (sim01 2.44 -> 1.60 mm).  Tried on the way, on sim01 / sim02 /
+sim03: a Gaussian kernel of the geodesic distance 1.28 / 1.35 / 1.45, of the Euclidean
+distance 1.31 on sim01; with the geodesic kernel an assumed noise of 0.3 / 0.5 / 0.8 mm per
+axis gave 1.450 / 1.447 / 1.456 on sim03.
 """
 
 from __future__ import annotations
