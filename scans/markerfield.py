@@ -42,7 +42,8 @@ error falls from 1.56 / 1.59 / 1.69 mm with the modes alone to 1.26 / 1.34 / 1.4
 beyond the other postures' (sim01 2.44 -> 1.60 mm).  Tried on the way, on sim01 / sim02 /
 sim03: a Gaussian kernel of the geodesic distance 1.28 / 1.35 / 1.45, of the Euclidean
 distance 1.31 on sim01; with the geodesic kernel an assumed noise of 0.3 / 0.5 / 0.8 mm per
-axis gave 1.450 / 1.447 / 1.456 on sim03.
+axis gave 1.450 / 1.447 / 1.456 on sim03; a smoother surface field (Lindgren's alpha = 3,
+C = A^-1 M A^-1 M A^-1) 1.44 against 1.43 on sim03.
 """
 
 from __future__ import annotations
