@@ -121,7 +121,9 @@ def choose_field(P: np.ndarray, mv: np.ndarray, vertices: np.ndarray, faces: np.
 
     P (P, N, 3) offsets, mv (M,) marker vertices, vertices (N, 3) / faces (F, 3) the neutral
     mesh.  Returns ([length, sd, noise] or None, {"none" | "length/sd": mean error mm}); None
-    with fewer than 3 postures."""
+    with fewer than 3 postures.  The weights and residuals are not clipped here as
+    :class:`FaceModel` clips them: scoring with the clips chose the same fields on scan-sim
+    but for a few postures (sim01 / sim03: 1.261 / 1.439 mm against 1.264 / 1.430)."""
     from scans.markerfield import gain_matrix, surface_covariance
 
     P = _check_postures(P, "choose_field")
