@@ -187,19 +187,19 @@ def build_face_model(template, marker_vertex: dict[str, int], postures: dict[str
             raise AvstimError(f"build_face_model: alpha={alpha!r}; pass a number or 'loo'")
         alpha, alpha_scores = choose_alpha(P, mv, variance=variance, seed=seed, n_samples=min(n_samples, 2000))
     field_scores = None
-    if marker_field is not None and not isinstance(marker_field, str):
-        try:
-            marker_field = np.asarray(marker_field, np.float64).reshape(3)
-        except (TypeError, ValueError):
-            raise AvstimError(f"build_face_model: marker_field={marker_field!r}; pass None, 'loo' or "
-                              "[length, sd, noise] mm") from None
+    bad_field = AvstimError(f"build_face_model: marker_field={marker_field!r}; pass None, 'loo' or "
+                            "[length, sd, noise] mm")
     if isinstance(marker_field, str):
         if marker_field != "loo":
-            raise AvstimError(f"build_face_model: marker_field={marker_field!r}; pass None, 'loo' or "
-                              "[length, sd, noise] mm")
+            raise bad_field
         marker_field, field_scores = choose_field(P, mv, template.vertices, template.faces, alpha=alpha,
                                                   noise_mm=marker_noise_mm, variance=variance, seed=seed,
                                                   n_samples=min(n_samples, 2000))
+    elif marker_field is not None:
+        try:
+            marker_field = np.asarray(marker_field, np.float64).reshape(3)
+        except (TypeError, ValueError):
+            raise bad_field from None
     A, b = _ridge(markers, mode_w, alpha)
     resid = np.sqrt(((markers @ A.T + b - mode_w) ** 2).mean())
     log.info("face model: %d postures -> %d modes (%.1f%% variance), marker-map rms residual %.3g",
