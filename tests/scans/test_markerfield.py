@@ -248,6 +248,28 @@ def test_field_round_trips_through_the_file(tmp_path):
     assert FaceModel.load(plain.save(tmp_path / "p.npz")).marker_field is None
 
 
+@pytest.mark.parametrize("fmt, match", [
+    ("avstim-face/2", r"'avstim-face/2'; this avstim reads 'avstim-face/1' — .*upgrade avstim or rebuild"),
+    ("mesh", r"'mesh'; .*not an avstim face model"),
+    (None, None),  # files without the field (none were written so) read as avstim-face/1
+])
+def test_face_file_format_is_checked(tmp_path, fmt, match):
+    V, F = _grid(11, 11)
+    post = _bump_postures(V, [(3, 3), (7, 7), (3, 7)], np.random.default_rng(4), width=2.0)
+    path = build_face_model(_Mesh(V, F), {"a": 0, "b": 60, "c": 120}, post, alpha=1e-2).save(tmp_path / "f.npz")
+    with np.load(path) as z:
+        d = {k: z[k] for k in z.files}
+    d.pop("format")
+    if fmt is not None:
+        d["format"] = np.array(fmt)
+    np.savez(path, **d)
+    if match is None:
+        assert FaceModel.load(path).n_modes == d["modes"].shape[0]
+    else:
+        with pytest.raises(AvstimError, match=r"f\.npz: field 'format' is " + match):
+            FaceModel.load(path)
+
+
 @pytest.mark.parametrize("kwargs, match", [
     (dict(marker_field="gp"), "marker_field='gp'"),
     (dict(marker_field=[6.0, 0.0, 0.2]), "field 'marker_field'"),
