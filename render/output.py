@@ -55,16 +55,25 @@ def publish(tmp, path) -> Path:
 
 # ---------------------------------------------------------------------------- EXR
 def _timecode(frame: int, fps: float):
-    """SMPTE time code (non-drop) for frame ``frame`` at ``fps``."""
+    """SMPTE ST 12-1 time code (non-drop) for frame ``frame`` at ``fps``, or None.
+
+    Nominal integer rates up to 30 count frames; even rates up to 60 (50, 59.94, 60) count
+    frame pairs, the second frame of a pair flagged by the field-phase bit (ST 12-1's
+    high-frame-rate convention); above 60 fps, or odd rates above 30, there is no SMPTE
+    time code and None is returned (the header keeps ``framenumber`` and the time in s)."""
     import OpenEXR
 
     nominal = max(1, int(round(fps)))
+    pairs = nominal > 30
+    if pairs and (nominal > 60 or nominal % 2):
+        return None
     f = int(frame)
     tc = OpenEXR.TimeCode()
     tc.hours = (f // (3600 * nominal)) % 24
     tc.minutes = (f // (60 * nominal)) % 60
     tc.seconds = (f // nominal) % 60
-    tc.frame = f % nominal
+    tc.frame = (f % nominal) // 2 if pairs else f % nominal
+    tc.fieldPhase = bool(pairs and f % 2)
     tc.dropFrame = False
     return tc
 
@@ -82,7 +91,7 @@ def write_exr(path: Path, rgb: np.ndarray, *, frame: int, fps: float, inputs_sha
     noise in float32 hardly compresses), so frames are stored uncompressed by default.
 
     Header: BT.709 chromaticities, ``framenumber``, ``timeCode`` (SMPTE, non-drop, at the
-    nominal integer rate), ``framesPerSecond`` (exact rational), the frame's time in
+    nominal integer rate; frame pairs at 50/60 fps, none above 60: :func:`_timecode`), ``framesPerSecond`` (exact rational), the frame's time in
     seconds and the inputs' sha256.
     """
     import fractions
@@ -97,10 +106,12 @@ def write_exr(path: Path, rgb: np.ndarray, *, frame: int, fps: float, inputs_sha
     r = fractions.Fraction(fps).limit_denominator(1001)
     header = {"compression": getattr(OpenEXR, EXR_COMPRESSION[compression]), "type": OpenEXR.scanlineimage,
               "chromaticities": REC709_CHROMATICITIES, "framenumber": int(frame),
-              "timeCode": _timecode(frame, fps),
               "framesPerSecond": r,  # written as an OpenEXR rational
               "avstim_time_s": f"{frame / fps:.9f}", "avstim_fps": f"{fps:.9g}",
               "avstim_inputs_sha256": inputs_sha256}
+    tc = _timecode(frame, fps)
+    if tc is not None:
+        header["timeCode"] = tc
     path = Path(path)
     with atomic_path(path) as tmp:
         OpenEXR.File(header, {"RGB": rgb}).write(str(tmp))

@@ -155,6 +155,12 @@ def test_exr_header_time_code_and_fps(tmp_path):
     h = read_exr(p)[1]
     assert str(h["framesPerSecond"]) == "30000/1001"
     assert (h["timeCode"].hours, h["timeCode"].minutes) == (0, 50)
+    # 50 / 59.94 fps: frame pairs, the second frame of a pair flagged; above 60 fps no time code
+    for frame, fps, want in ((101, 50.0, (2, 0, 1)), (100, 50.0, (2, 0, 0)), (119, 60000 / 1001, (1, 29, 1))):
+        tc = read_exr(write_exr(tmp_path / "h.exr", img, frame=frame, fps=fps, inputs_sha256="x"))[1]["timeCode"]
+        assert (tc.seconds, tc.frame, int(tc.fieldPhase)) == want
+    h = read_exr(write_exr(tmp_path / "k.exr", img, frame=7, fps=120.0, inputs_sha256="x"))[1]
+    assert "timeCode" not in h and h["framenumber"] == 7 and h["framesPerSecond"] == 120
     import os
 
     umask = os.umask(0)
