@@ -58,6 +58,9 @@ def load_audio(path: str | os.PathLike, *, target_rate: float | None = None) -> 
                           "convert it to WAV or FLAC (e.g. with ffmpeg)") from None
     if data.shape[0] == 0:
         raise AvstimError(f"{path}: audio file holds no samples; pass a non-empty recording")
+    if data.shape[1] > 1:
+        log.warning("%s: %d audio channels mixed to mono (their mean); avstim reads and writes mono speech",
+                    path, data.shape[1])
     audio = data.mean(axis=1) if data.shape[1] > 1 else data[:, 0]
     rate = int(rate)
     if target_rate is not None and int(round(target_rate)) != rate:

@@ -47,6 +47,12 @@ class VideoPreset:
     rgb: bool = False  # encodes RGB planes (matrix tag RGB, full range) instead of Y'CbCr
     extra: dict = dc_field(default_factory=dict)  # codec-context attributes (e.g. ProRes profile)
 
+    def depth(self, bits: int) -> int:
+        """Bits per component the encoded video carries for display frames of ``bits`` bits."""
+        import av
+
+        return max(c.bits for c in av.VideoFormat(self.pix_fmt[bits]).components)
+
 
 PRESETS = {
     # FFV1 (lossless, intra-only, slice CRCs) on RGB (bgr0 / gbrp10 / gbrp16) + FLAC in Matroska:
@@ -157,7 +163,13 @@ class StimulusWriter:
         self.as_ = self.out.add_stream(self.p.acodec, rate=int(sample_rate))
         self.as_.layout = "mono"
         self.sample_rate = int(sample_rate)
-        self.pcm = np.clip(np.round(np.asarray(audio, dtype=np.float64) * 32767.0), -32768, 32767).astype(np.int16)
+        # 16-bit PCM at the scale soundfile reads it (int / 32768): a 16-bit source keeps its exact samples
+        x = np.round(np.asarray(audio, dtype=np.float64) * 32768.0)
+        over = int(np.count_nonzero((x > 32767) | (x < -32768)))
+        if over:
+            log.warning("%s: %d audio samples (%.3f %%) lie outside [-1, 1) and are clipped to 16-bit PCM; "
+                        "lower the level of the source (or the mix gain)", self.path, over, 100.0 * over / x.size)
+        self.pcm = np.clip(x, -32768, 32767).astype(np.int16)
         self.audio_done = 0
         self.n = 0
         self.frame_sha256: list[str] = []

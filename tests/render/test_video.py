@@ -195,3 +195,28 @@ def test_unknown_preset(tmp_path):
     with pytest.raises(AvstimError, match="'webm' is not known; valid: archive, playback, prores"):
         StimulusWriter(tmp_path / "a.webm", width=W, height=H, fps=FPS, audio=_audio(1), sample_rate=SR,
                        preset="webm")
+
+
+@pytest.mark.parametrize("preset", ["playback", "prores"])
+def test_a_16_bit_source_is_muxed_sample_exact(tmp_path, preset):
+    import soundfile as sf
+
+    from estimation.audio import load_audio
+
+    n = 10
+    pcm = np.random.default_rng(5).integers(-32768, 32768, int(n * SR / FPS)).astype(np.int16)
+    pcm[:2] = (-32768, 32767)  # both rails
+    sf.write(tmp_path / "a.wav", pcm, SR, subtype="PCM_16")
+    audio, _ = load_audio(tmp_path / "a.wav")
+    p = _write_preset(tmp_path / f"s.{SUFFIX[preset]}", _frames(n), audio, preset, 8)
+    with av.open(str(p.path)) as c:
+        got = np.concatenate([f.to_ndarray().ravel() for f in c.decode(audio=0)])
+    assert got.dtype == np.int16 and np.array_equal(got[:len(pcm)], pcm)
+
+
+def test_over_range_audio_is_clipped_with_a_warning(tmp_path, caplog):
+    n = 5
+    a = _audio(n) * 5.0  # peaks 1.5
+    with caplog.at_level("WARNING"):
+        _write(tmp_path / "loud.mp4", _frames(n), a)
+    assert any("outside [-1, 1)" in r.getMessage() and "clipped" in r.getMessage() for r in caplog.records)
