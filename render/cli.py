@@ -9,7 +9,9 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from render.errors import AvstimError
@@ -92,15 +94,28 @@ def cmd_calibration(args) -> int:
 
 
 # ---------------------------------------------------------------------------- verify
-def _verify_expectations(path: Path, sidecar_path: Path | None, audio: str | None):
-    """(kwargs for render.video.verify, description of the bit-exactness reference)."""
-    expect, ref_desc = {}, None
+def _verify_expectations(path: Path, sidecar_path: Path | None, audio: str | None, *, explicit: bool = False):
+    """(kwargs for render.video.verify, description of the bit-exactness reference, problems with the
+    sidecar's own records of this video, what was not checked)."""
+    expect, ref_desc, problems, unchecked = {}, None, [], []
+    if explicit and not sidecar_path.is_file():
+        raise AvstimError(f"--sidecar {sidecar_path}: file not found; pass the stimulus's .json sidecar "
+                          "(written next to the video) or leave --sidecar out")
     if sidecar_path is not None and sidecar_path.is_file():
         try:
             sc = json.loads(sidecar_path.read_text())
             expect = {"audio_samples": sc["audio_samples"], "sample_rate": sc["audio_sample_rate"], "fps": sc["fps"]}
-        except (ValueError, KeyError) as exc:
-            raise AvstimError(f"{sidecar_path}: not a stimulus sidecar ({exc}); pass --sidecar or remove it") from None
+        except (ValueError, KeyError, TypeError) as exc:
+            fix = "pass the stimulus's own sidecar" if explicit else "pass --sidecar with the right one, or remove it"
+            raise AvstimError(f"{sidecar_path}: not a stimulus sidecar ({exc.__class__.__name__}: {exc}); {fix}") from None
+        if sc.get("video") not in (None, path.name):
+            problems.append(f"the sidecar {sidecar_path.name} describes {sc['video']}, not {path.name}")
+        elif path.name in sc.get("outputs", {}):
+            from render.atomic import sha256_file
+
+            if sha256_file(path) != sc["outputs"][path.name]:
+                problems.append(f"its sha256 differs from the one {sidecar_path.name} recorded when it was written "
+                                "(re-encoded, replaced or damaged)")
         if sc.get("video_preset") == "archive":
             exrs = [k for k in sc.get("outputs", {}) if k.endswith(".exr")]
             if exrs and all((sidecar_path.parent / k).is_file() for k in exrs):
@@ -116,7 +131,10 @@ def _verify_expectations(path: Path, sidecar_path: Path | None, audio: str | Non
 
         x, sr = load_audio(audio)
         expect = {"audio_samples": len(x), "sample_rate": sr}
-    return expect, ref_desc
+    else:
+        unchecked.append("the audio length and frame count against the source (no sidecar; pass --sidecar or "
+                         "--audio)")
+    return expect, ref_desc, problems, unchecked
 
 
 def _report_verify(path: Path, sidecar: dict, out: Path | None = None) -> None:
@@ -138,8 +156,12 @@ def cmd_verify(args) -> int:
     if not path.is_file():
         raise AvstimError(f"{path}: file not found; pass a stimulus video made by 'avstim render' or 'avstim demo'")
     sidecar_path = Path(args.sidecar) if args.sidecar else path.with_suffix(".json")
-    expect, ref_desc = _verify_expectations(path, sidecar_path, args.audio)
-    problems, facts = verify(path, **expect)
+    expect, ref_desc, problems, unchecked = _verify_expectations(path, sidecar_path, args.audio,
+                                                                 explicit=bool(args.sidecar))
+    found, facts = verify(path, **expect)
+    problems = found + problems
+    if unchecked:
+        facts["not_checked"] = unchecked
     if ref_desc:
         facts["bit_exact_reference"] = ref_desc
     if args.json:
@@ -152,6 +174,8 @@ def cmd_verify(args) -> int:
         exact = f", bit-exact to the {ref_desc}" if facts.get("bit_exact") else ""
         print(f"OK {path}: {facts['frames']} frames at {facts['fps']:g} fps, {facts['audio_samples']} audio samples "
               f"at {facts['sample_rate']} Hz, both from 0 s, BT.709-tagged ({facts['vcodec']}/{facts['acodec']}){exact}")
+        for u in unchecked:
+            print(f"  not checked: {u}")
     return 0
 
 
@@ -252,19 +276,55 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+_SIGNAL: dict = {"received": None}
+
+
+def _on_signal(signum, frame):
+    """SIGTERM (what SLURM's scancel / walltime sends) and SIGINT: unwind like Ctrl-C, so the
+    temp files of a half-written stimulus are removed on the way out."""
+    _SIGNAL["received"] = signum
+    raise KeyboardInterrupt
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="avstim: %(levelname)s: %(message)s")
+    handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            handlers[sig] = signal.signal(sig, _on_signal)
+    _SIGNAL["received"] = None
     try:
         return int(args.func(args) or 0)
     except AvstimError as exc:
         print(f"avstim: error: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
-        print("avstim: interrupted", file=sys.stderr)
-        return 130
+        return _interrupted()
+    except RuntimeError:
+        if _SIGNAL["received"] is not None:  # raised inside a Dr.Jit callback, which wraps it
+            return _interrupted()
+        raise
+    except OSError as exc:  # a path the user gave that cannot be written / read
+        if args.verbose:
+            import traceback
+
+            traceback.print_exc()
+        where = exc.filename if exc.filename is not None else ""
+        print(f"avstim: error: {where}{': ' if where else ''}{exc.strerror or exc}; check the path (a file where a "
+              "folder is needed, a missing folder, or no permission)", file=sys.stderr)
+        return AvstimError.exit_code
+    finally:
+        for sig, h in handlers.items():
+            signal.signal(sig, h)
+
+
+def _interrupted() -> int:
+    sig = _SIGNAL["received"] or signal.SIGINT
+    print(f"avstim: interrupted ({signal.Signals(sig).name})", file=sys.stderr)
+    return 128 + int(sig)
 
 
 if __name__ == "__main__":

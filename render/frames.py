@@ -180,7 +180,13 @@ class FaceRenderer:
         self.scene = presets.load_scene(d, mi=mi)
         self.params = mi.traverse(self.scene)
         self._keys = [f"{name}.vertex_positions" for name, _, _ in self._parts]
-        self.spp = int(scene["spp"])
+        # the sampler rounds some counts up to its grid (multijitter a x b, stratified a^2,
+        # ldsampler 2^k): record what is rendered, in the spec the sidecar and hashes use
+        self.spp = int(self.scene.sensors()[0].sampler().sample_count())
+        if self.spp != int(scene["spp"]):
+            log.warning("spp %d: the %s sampler renders %d samples per pixel (its sample grid); recording %d",
+                        int(scene["spp"]), scene["sampler"], self.spp, self.spp)
+            scene["spp"] = self.spp
 
     def posed_vertices(self, weights: np.ndarray, pose: np.ndarray | None = None) -> np.ndarray:
         """(N, 3) world vertices for weights (K,) or (n_weights,) (:meth:`FaceModel.deform`) and a head pose (6,)."""

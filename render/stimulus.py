@@ -89,10 +89,19 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
     for name, v in (("--spp", spp), ("--size width", width), ("--size height", height)):
         if v is not None and v < 1:
             raise AvstimError(f"{name} is {v}; it must be a positive integer")
-    if not (fps > 0):
-        raise AvstimError(f"--fps is {fps}; it must be positive")
+    if not (np.isfinite(fps) and fps > 0):
+        raise AvstimError(f"--fps is {fps}; it must be a positive, finite number")
+    if not stem or stem in (".", "..") or any(c in stem for c in "/\\\0"):
+        raise AvstimError(f"--stem {stem!r}: give a plain file name stem without '/', '\\' (the files go into --out)")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise AvstimError(f"--out {out_dir}: exists and is not a folder; pass a folder (it is created if missing)")
     if bits not in BITS:
         raise AvstimError(f"--bits is {bits}; use one of {', '.join(map(str, BITS))}")
+    vdepth = VIDEO_PRESETS[preset].depth(bits)
+    if vdepth < bits:
+        log.warning("--bits %d with video preset %r: its %s stream carries %d bits per component, the frames are "
+                    "rounded to that; use --preset archive for a bit-exact %d-bit video", bits, preset,
+                    VIDEO_PRESETS[preset].vcodec, vdepth, bits)
     profile = display_profile(display)
     spec = presets.get(scene, width=width, height=height, spp=spp, fps=float(fps))
     audio, sr = load_audio(audio_path)
@@ -133,7 +142,10 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
     renderer = FaceRenderer(face_model, spec, materials=materials_opts, base_dir=base_dir)
 
     # outputs (temp names until complete)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise AvstimError(f"--out {out_dir}: cannot create the folder ({exc.strerror}); pass a writable folder") from None
     video_path = out_dir / f"{stem}.{VIDEO_PRESETS[preset].container}"
     sidecar_path = out_dir / f"{stem}.json"
     exr_dir = out_dir / f"{stem}_exr"
@@ -177,7 +189,7 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
         "frame_count": n_frames,
         "audio_sample_rate": sr, "audio_samples": int(len(audio)),
         "video_preset": preset, "video": video_path.name, "display": profile.describe(),
-        "display_spec": profile.spec(), "bits": bits,
+        "display_spec": profile.spec(), "bits": bits, "video_bits": vdepth,
         "reference_white": white,
         "frame_sha256": writer.frame_sha256,
         "seeds": {"rule": "sha256(stem \\0 frame)[:4] little-endian & 0x7fffffff", "stem": stem},

@@ -68,3 +68,93 @@ def test_nothing_left_on_failure(tmp_path, speech_wav, track_file, face):
     assert sorted(p.name for p in out.iterdir()) == before
     assert not [p for p in out.iterdir() if p.name.startswith(".tmp-")]
     assert np.isfinite(json.loads((out / "speech.json").read_text())["reference_white"])
+
+
+def test_verify_checks_the_sidecar_against_the_video(tmp_path, capsys, speech_wav, track_file):
+    out = _render(tmp_path, speech_wav, track_file, "--no-exr", "--stem", "a")
+    main(["render", "--audio", str(speech_wav), "--track", str(track_file), "--size", "32x24", "--spp", "2",
+          "--out", str(out / "b"), "--quiet", "--no-exr", "--stem", "a"])
+    capsys.readouterr()
+    # an explicit sidecar that is not there is an error, not a silent pass
+    assert main(["verify", str(out / "a.mp4"), "--sidecar", str(tmp_path / "nope.json")]) == 2
+    assert "--sidecar" in (err := capsys.readouterr().err) and "nope.json: file not found" in err
+    # another render's video copied over this one: same streams, other bytes
+    (out / "a.mp4").write_bytes((out / "b" / "a.mp4").read_bytes())
+    assert main(["verify", str(out / "a.mp4")]) == 1
+    assert "sha256 differs from the one a.json recorded" in capsys.readouterr().err
+    # a sidecar of another video
+    side = json.loads((out / "b" / "a.json").read_text())
+    side["video"] = "other.mp4"
+    (out / "b" / "a.json").write_text(json.dumps(side))
+    assert main(["verify", str(out / "b" / "a.mp4")]) == 1
+    assert "describes other.mp4, not a.mp4" in capsys.readouterr().err
+    # no sidecar, no audio: passes on what it can check and says what it did not
+    (out / "b" / "a.json").unlink()
+    assert main(["verify", str(out / "b" / "a.mp4")]) == 0
+    assert "not checked: the audio length" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("extra, match", [
+    (["--stem", "sub/x"], r"--stem 'sub/x': give a plain file name stem"),
+    (["--stem", ".."], r"--stem '\.\.'"),
+    (["--fps", "inf"], r"--fps is inf; it must be a positive, finite number"),
+    (["--out", "FILE"], r"--out .*FILE: exists and is not a folder"),
+    (["--out", "FILE/sub"], r"--out .*FILE/sub: cannot create the folder"),
+])
+def test_bad_output_arguments_fail_before_rendering(tmp_path, capsys, speech_wav, track_file, extra, match):
+    import re
+
+    (tmp_path / "FILE").write_text("x")
+    extra = [str(tmp_path / e) if e.startswith("FILE") else e for e in extra]
+    args = ["render", "--audio", str(speech_wav), "--track", str(track_file), "--size", "32x24", "--spp", "1",
+            "--out", str(tmp_path / "o"), "--quiet", "--no-exr", *extra]
+    assert main(args) == 2
+    assert re.search(match, capsys.readouterr().err)
+    assert not (tmp_path / "o").exists()
+
+
+def test_high_frame_rates_and_rounded_spp_are_recorded(tmp_path, speech_wav, face, caplog):
+    import soundfile as sf
+
+    from render_helpers import save_track, synthetic_track
+
+    x, sr = sf.read(speech_wav)
+    sf.write(tmp_path / "s.wav", x[: int(0.2 * sr)], sr)  # 0.2 s: 12 frames at 60 fps
+    fast = save_track(synthetic_track(face, 12, fps=60.0), tmp_path / "t60.npz")
+    out = tmp_path / "o"
+    with caplog.at_level("WARNING"):
+        assert main(["render", "--audio", str(tmp_path / "s.wav"), "--track", str(fast), "--fps", "60",
+                     "--size", "32x24", "--spp", "5", "--bits", "10", "--out", str(out), "--quiet"]) == 0
+    side = json.loads((out / "s.json").read_text())
+    assert side["frame_count"] == 12 and side["fps"] == 60
+    assert side["spp"] == 6 and side["inputs"]["scene"]["spp"] == 6  # multijitter renders a 2 x 3 grid
+    assert side["bits"] == 10 and side["video_bits"] == 8
+    msgs = " ".join(r.getMessage() for r in caplog.records)
+    assert "renders 6 samples per pixel" in msgs and "--bits 10 with video preset 'playback'" in msgs
+    from render.output import read_exr
+
+    h = read_exr(out / "s_exr" / "000011.exr")[1]  # frame pairs at 60 fps: frame 11 = pair 5, second field
+    assert (h["timeCode"].frame, int(h["timeCode"].fieldPhase)) == (5, 1)
+
+
+def test_sigterm_mid_render_leaves_no_temp_files(tmp_path, speech_wav, track_file):
+    """SLURM's scancel / walltime sends SIGTERM: the render unwinds and removes its temp files."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "o"
+    proc = subprocess.Popen([sys.executable, "-m", "render.cli", "render", "--audio", str(speech_wav), "--track",
+                             str(track_file), "--size", "160x120", "--spp", "64", "--out", str(out), "--quiet"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.time()
+    while time.time() - t0 < 120 and not (out.is_dir() and any(p.name.startswith(".tmp-") for p in out.iterdir())
+                                          and any(out.glob(".tmp-*_exr-*/*.exr"))):
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert "interrupted (SIGTERM)" in err and "Traceback" not in err
+    assert sorted(p.name for p in out.iterdir()) == []
