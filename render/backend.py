@@ -101,12 +101,17 @@ def _prepare_llvm_env(info: BackendInfo) -> None:
         info.llvm_path = user
         info.llvm_version = llvm_version_of(user)
         info.llvm_source = "env"
+        bad = None
         if not os.path.isfile(user):
-            info.warnings.append(f"DRJIT_LIBLLVM_PATH={user} does not exist; {FAST_PATH_HINT}")
+            bad = f"DRJIT_LIBLLVM_PATH={user} does not exist"
         elif info.llvm_version is not None and info.llvm_version < MIN_LLVM:
-            info.warnings.append(
-                f"DRJIT_LIBLLVM_PATH={user} is LLVM {info.llvm_version}; Dr.Jit aborts with LLVM < {MIN_LLVM} "
-                f"('Cannot select ... fminimum'); {FAST_PATH_HINT}")
+            bad = (f"DRJIT_LIBLLVM_PATH={user} is LLVM {info.llvm_version}; Dr.Jit aborts with LLVM < {MIN_LLVM} "
+                   "('Cannot select ... fminimum')")
+        if bad:
+            alt, _ = find_llvm()
+            fix = (f"a usable one is installed: unset DRJIT_LIBLLVM_PATH (avstim then finds it) or set it to {alt}"
+                   if alt and alt != user else FAST_PATH_HINT)
+            info.warnings.append(f"{bad}; {fix}")
         return
     path, _seen = find_llvm()
     if path:
@@ -143,7 +148,15 @@ def init(kind: str = "rgb", *, threads: int | None = None) -> BackendInfo:
         # from the scene's emitter order: see scenes.presets.load_scene.)
         n = threads if threads is not None else os.environ.get("AVSTIM_THREADS")
         if n is not None:
-            dr.set_thread_count(int(n))
+            try:
+                n = int(n)
+            except ValueError:
+                n = -1
+            if n < 1:
+                src = "threads" if threads is not None else "AVSTIM_THREADS"
+                raise AvstimError(f"{src}={threads if threads is not None else os.environ['AVSTIM_THREADS']!r}: "
+                                  "give a positive whole number of LLVM threads (or unset it: all cores)")
+            dr.set_thread_count(n)
         import mitsuba as mi
 
         forced = os.environ.get("AVSTIM_VARIANT")
@@ -156,7 +169,9 @@ def init(kind: str = "rgb", *, threads: int | None = None) -> BackendInfo:
             info.backend = "llvm"
         else:
             info.backend = "scalar"
-            msg = (f"no working CUDA device and no libLLVM >= {MIN_LLVM}: rendering with the slow "
+            why = ("the libLLVM that DRJIT_LIBLLVM_PATH names is not usable (see above)" if info.llvm_source == "env"
+                   else f"no libLLVM >= {MIN_LLVM}")
+            msg = (f"no working CUDA device and {why}: rendering with the slow "
                    f"scalar variant (about 10-50x slower); to get the fast path, {FAST_PATH_HINT}")
             info.warnings.append(msg)
         info.versions = {"mitsuba": mi.__version__, "drjit": dr.__version__, "python": sys.version.split()[0]}
@@ -178,7 +193,12 @@ def init(kind: str = "rgb", *, threads: int | None = None) -> BackendInfo:
         raise AvstimError(f"Mitsuba variant {variant!r} is not in this build ({', '.join(mi.variants())}); "
                           "unset AVSTIM_VARIANT or pick one of those")
     if mi.variant() != variant:
-        mi.set_variant(variant)
+        try:
+            mi.set_variant(variant)
+        except (ImportError, RuntimeError) as exc:
+            raise AvstimError(f"Mitsuba variant {variant!r} cannot start here ({str(exc).splitlines()[0]}); "
+                              + ("AVSTIM_VARIANT asks for it: unset it or pick a variant this machine runs, e.g. "
+                                 "llvm_ad_rgb or scalar_rgb" if forced else "run 'avstim doctor'")) from None
     info.variant = variant
     if info.backend == "llvm":
         info.threads = int(dr.thread_count())

@@ -58,3 +58,20 @@ def test_scalar_fallback_warns_with_fix(tmp_path):
     rep = json.loads(r.stdout)
     assert rep["variant"] == "scalar_rgb"
     assert any("libllvm19" in w for w in rep["warnings"])
+
+
+@pytest.mark.parametrize("var, value, match", [
+    ("AVSTIM_THREADS", "-1", r"AVSTIM_THREADS='-1': give a positive whole number of LLVM threads"),
+    ("AVSTIM_THREADS", "abc", r"AVSTIM_THREADS='abc': give a positive whole number"),
+    ("AVSTIM_VARIANT", "cuda_ad_rgb", r"variant 'cuda_ad_rgb' cannot start here .*AVSTIM_VARIANT asks for it"),
+])
+def test_bad_backend_environment_is_a_one_line_error(var, value, match):
+    import re
+
+    if var == "AVSTIM_VARIANT":
+        if backend.init("rgb").backend == "cuda":
+            pytest.skip("this machine has a CUDA device: the variant starts")
+    env = dict(os.environ, **{var: value})
+    r = _doctor(env)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert re.search(match, r.stderr), r.stderr
