@@ -22,6 +22,8 @@ from pathlib import Path
 from render.atomic import write_text as _atomic_write_text
 from render.errors import AvstimError
 
+from .cliargs import output_file, positive_fps
+
 log = logging.getLogger(__name__)
 
 
@@ -51,6 +53,7 @@ def cmd_evaluate(args) -> int:
     from .train import evaluate
 
     data = _data_dir(args.data)
+    json_out = output_file(args.json, "--json", example="ev.json")  # before the (long) evaluation
     if args.plots:
         from .plots import require_matplotlib
 
@@ -60,7 +63,7 @@ def cmd_evaluate(args) -> int:
                           "(or leave it out to use the shipped ones)")
     res = evaluate(data, models_dir=args.models, holdout=args.holdout,
                    plot_dir=Path(args.plots) if args.plots else None, n_plots=args.n_plots)
-    _atomic_write_text(Path(args.json), json.dumps(res, indent=2) + "\n")
+    _atomic_write_text(json_out, json.dumps(res, indent=2) + "\n")
     for m, r in res["methods"].items():
         print(f"{m}: r_T={r['r_T']:.3f}  " + " ".join(f"{k}={v:.3f}" for k, v in r["r_regions"].items()))
     for m, r in res["head"].items():
@@ -77,16 +80,18 @@ def cmd_run(args) -> int:
     out = Path(args.out)
     if out.suffix != ".npz":
         raise AvstimError(f"--out {out}: track files are .npz; pass a path ending in .npz")
+    output_file(out, "--out", example="track.npz")
+    fps = positive_fps(args.fps, "--fps")
     if args.emg:
         from .emg.pipeline import track_from_emg
 
-        track = track_from_emg(args.emg, fps=args.fps, method=args.emg_method)
+        track = track_from_emg(args.emg, fps=fps, method=args.emg_method)
     else:
         from .audio import load_audio
         from .pipeline import estimate_track
 
         audio, sr = load_audio(args.audio)
-        track = estimate_track(audio, sr, fps=args.fps or 25.0, face_method=args.face_method,
+        track = estimate_track(audio, sr, fps=25.0 if fps is None else fps, face_method=args.face_method,
                                head_method=args.head_method, source=str(args.audio))
     track.save(out)
     print(out)

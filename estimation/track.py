@@ -127,9 +127,18 @@ class FaceTrack:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "FaceTrack":
-        """Read a track file; bad content raises :class:`AvstimError` naming file and field."""
+        """Read a track file; bad content raises :class:`AvstimError` naming file and field.
+
+        ``format`` must be :data:`TRACK_FORMAT` (a file without the field is an older one and
+        is read as it); any other value, another version or a foreign file, is refused."""
         path = Path(path)
         data = load_npz(path, what=".npz track file", fix="make one with 'avstim estimate run'")
+        fmt = str(data["format"]) if "format" in data else TRACK_FORMAT  # no field: written before it existed
+        if fmt != TRACK_FORMAT:
+            raise AvstimError(f"{path}: field 'format' is {fmt!r}; this avstim reads {TRACK_FORMAT!r} — "
+                              + ("the file was written by another avstim version: upgrade avstim or remake the "
+                                 "track with 'avstim estimate run'" if fmt.startswith("avstim-track/") else
+                                 "it is not an avstim face track; make one with 'avstim estimate run'"))
         required = ("fps", "face_pcs", "head_pose", "pca_mean", "pca_basis", "marker_names")
         for key in required:
             if key not in data:

@@ -1,7 +1,7 @@
 """Training and evaluation of the shipped estimators on a recording folder.
 
 A recording folder is laid out like ``../shared/data/grid_s1``: ``manifest.json``
-(``utterances[].id``) and per utterance ``<id>.flac`` (mono) + ``<id>.npz``
+(``utterances[].id``; optional, see :func:`list_ids`) and per utterance ``<id>.flac`` (mono) + ``<id>.npz``
 (``markers`` (T, M, 3) mm with NaN on invalid frames, ``valid`` (T,), ``head_pose``
 (T, 6), ``fps``, ``marker_names``).  Frame ``i`` is at ``i / fps`` s.
 
@@ -68,20 +68,52 @@ def feature_meta() -> dict:
             "mel": {k: list(v) if isinstance(v, tuple) else v for k, v in DEFAULT_MEL.items()}}
 
 
-def list_ids(data_dir) -> list[str]:
-    """Utterance ids from ``<data_dir>/manifest.json``."""
+def list_ids(data_dir, *, audio: bool = True) -> list[str]:
+    """Utterance ids of a recording folder.
+
+    From ``<data_dir>/manifest.json`` (``utterances[].id``) when it exists.  Without a
+    manifest: the sorted stems of the folder's ``<id>.npz`` files - with ``audio`` (the
+    speech path) only those with a matching ``<id>.flac`` / ``<id>.wav`` (the others are
+    skipped with a warning); ``audio=False`` (EMG folders, which hold no audio) all of them.
+    The rule used is logged.
+    """
     data_dir = Path(data_dir)
     man = data_dir / "manifest.json"
     if not man.is_file():
-        raise AvstimError(f"{man}: manifest not found; pass --data a recording folder such as ../shared/data/grid_s1")
+        return _ids_from_files(data_dir, audio=audio)
     try:
         m = json.loads(man.read_text())
         ids = [str(u["id"]) for u in m["utterances"]]
     except Exception as exc:  # noqa: BLE001
         raise AvstimError(f"{man}: field 'utterances[].id' unreadable ({exc.__class__.__name__}); "
-                          "the manifest must list the utterance ids") from None
+                          "the manifest must list the utterance ids (or remove it: the folder's "
+                          "<id>.npz files are then the utterances)") from None
     if not ids:
         raise AvstimError(f"{man}: lists no utterances; pass a folder with recordings")
+    log.info("%s: %d utterance ids from the manifest", man, len(ids))
+    return ids
+
+
+def _ids_from_files(data_dir: Path, *, audio: bool) -> list[str]:
+    """Ids of a folder without manifest.json (see :func:`list_ids`)."""
+    stems = sorted(p.stem for p in data_dir.glob("*.npz") if p.is_file() and not p.name.startswith("."))
+    if not audio:
+        if not stems:
+            raise AvstimError(f"{data_dir}: no manifest.json and no <id>.npz recordings; pass --data a recording "
+                              "folder such as ../shared/data/grid_s1_emg")
+        log.info("%s: no manifest.json; the utterances are the %d <id>.npz files (sorted by id)", data_dir, len(stems))
+        return stems
+    ids = [s for s in stems if (data_dir / f"{s}.flac").is_file() or (data_dir / f"{s}.wav").is_file()]
+    if not ids:
+        found = f"{len(stems)} .npz file(s) but none with a matching <id>.flac/<id>.wav" if stems else "no <id>.npz files"
+        raise AvstimError(f"{data_dir}: no manifest.json and {found}; pass --data a recording folder such as "
+                          "../shared/data/grid_s1 (manifest.json, or <id>.flac + <id>.npz per utterance)")
+    skipped = sorted(set(stems) - set(ids))
+    if skipped:
+        log.warning("%s: %d .npz file(s) without a matching <id>.flac/<id>.wav skipped (%s)", data_dir, len(skipped),
+                    ", ".join(skipped[:5]) + (" ..." if len(skipped) > 5 else ""))
+    log.info("%s: no manifest.json; the utterances are the %d <id>.npz files with a matching audio file "
+             "(sorted by id)", data_dir, len(ids))
     return ids
 
 
@@ -143,7 +175,8 @@ def load_utterance(data_dir, uid: str) -> tuple[Utterance, tuple[str, ...], floa
     data_dir = Path(data_dir)
     npz = data_dir / f"{uid}.npz"
     if not npz.is_file():
-        raise AvstimError(f"{npz}: motion file listed in the manifest is missing; restore it or drop the id")
+        raise AvstimError(f"{npz}: motion file of utterance {uid!r} is missing; restore it or drop the id from "
+                          "the manifest")
     try:
         z = np.load(npz, allow_pickle=False)
     except Exception as exc:  # noqa: BLE001

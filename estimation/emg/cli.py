@@ -20,6 +20,7 @@ from pathlib import Path
 from render.atomic import write_text as _atomic_write_text
 from render.errors import AvstimError
 
+from ..cliargs import output_file, positive_fps
 from .methods import DEFAULT_EMG_METHOD, EMG_METHODS
 from .pipeline import track_from_emg  # noqa: F401  (public: used by 'estimate run --emg')
 from .train import train_all_emg  # noqa: F401  (public: used by 'estimate train')
@@ -41,9 +42,10 @@ def cmd_evaluate_emg(args) -> int:
         from .plots import require_matplotlib
 
         require_matplotlib()
+    json_out = output_file(args.json, "--json", example="ev.json")  # before the evaluation
     res = evaluate_emg(_data_dir(args.data), models_dir=args.models, methods=tuple(args.methods),
                        plots_dir=args.plots)
-    _atomic_write_text(Path(args.json), json.dumps(res, indent=2) + "\n")
+    _atomic_write_text(json_out, json.dumps(res, indent=2) + "\n")
     for m, r in res["methods"].items():
         e = r["thresholds"]["5"]
         print(f"{m}: at 5 mm mean r_pc={sum(e['r_pc']) / len(e['r_pc']):.3f} r_T={e['r_T']:.3f} "
@@ -61,7 +63,8 @@ def cmd_run_emg(args) -> int:
     out = Path(args.out)
     if out.suffix != ".npz":
         raise AvstimError(f"--out {out}: track files are .npz; pass a path ending in .npz")
-    track = track_from_emg(args.emg, fps=args.fps, method=args.method)
+    output_file(out, "--out", example="track.npz")
+    track = track_from_emg(args.emg, fps=positive_fps(args.fps, "--fps"), method=args.method)
     track.save(out)
     print(out)
     return 0

@@ -2,7 +2,8 @@
 
 Per utterance ``<id>.npz``: ``markers`` (T, M, 3) mm (NaN on invalid frames), ``valid``
 (T,), ``fps``, ``marker_names`` (M,), ``emg`` (N, C), ``emg_rate``, ``emg_channels`` (C,);
-``manifest.json`` lists ``utterances[].id``.  Frame ``i`` is at ``i / fps`` s, EMG sample
+``manifest.json`` lists ``utterances[].id`` (optional: without it every ``<id>.npz`` is an
+utterance, no audio needed; :func:`estimation.train.list_ids`).  Frame ``i`` is at ``i / fps`` s, EMG sample
 ``k`` at ``k / emg_rate`` s on the same clock.
 
 Face targets follow :mod:`estimation.train`: each utterance's mean marker shape (over
@@ -84,7 +85,7 @@ def load_emg_utterance(data_dir, uid: str, *, preprocess: dict | None = None, ex
     """
     npz = Path(data_dir) / f"{uid}.npz"
     if not npz.is_file():
-        raise AvstimError(f"{npz}: file listed in the manifest is missing; restore it or drop the id")
+        raise AvstimError(f"{npz}: file of utterance {uid!r} is missing; restore it or drop the id from the manifest")
     with np.load(npz, allow_pickle=False) as z:
         for key in ("markers", "fps", "marker_names", "emg", "emg_rate", "emg_channels"):
             if key not in z.files:
@@ -110,7 +111,7 @@ def load_emg_dataset(data_dir, ids=None, *, progress: bool = True, preprocess: d
     :func:`load_emg_utterance`."""
     from tqdm import tqdm
 
-    ids = list_ids(data_dir) if ids is None else list(ids)
+    ids = list_ids(data_dir, audio=False) if ids is None else list(ids)
     utts, first = [], None
     for uid in tqdm(ids, desc="emg", unit="utt", disable=not progress, leave=False):
         u, names, ch, fps, rate = load_emg_utterance(data_dir, uid, preprocess=preprocess, extra=extra)

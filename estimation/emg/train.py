@@ -107,7 +107,7 @@ def train_all_emg(data_dir, out_dir=None, *, methods=EMG_METHODS, progress: bool
     ``out_dir/split`` (first 80 % of the sha1-sorted ids).  Returns name -> path.
     """
     out_dir = Path(out_dir or EMG_MODELS_DIR)
-    ids = list_ids(data_dir)
+    ids = list_ids(data_dir, audio=False)
     ds = load_emg_dataset(data_dir, ids, progress=progress, preprocess=preprocess_settings(PREPROCESS),
                           extra=[METHOD_PREPROCESS[m] for m in methods if m in METHOD_PREPROCESS])
     train_ids, _ = split_ids(ids, HOLDOUT)
@@ -189,7 +189,7 @@ def evaluate_emg(data_dir, *, models_dir=None, methods=EMG_METHODS, plots_dir=No
     ``{"methods": {m: {"thresholds": {"none"|"2"|"5"|"15": {"r_pc", "r_T",
     "resets_per_s"}}}}, "split", "models", "n_utterances"}``.
     """
-    ids = list_ids(data_dir)
+    ids = list_ids(data_dir, audio=False)
     base = Path(models_dir or EMG_MODELS_DIR)
     chosen = None
     for d in (base, base / "split"):

@@ -89,3 +89,27 @@ def test_real_utterance_correlates(grid_dir):
     i = names.index("ll_mid")
     pred, meas = tr.markers()[valid, i, 1], markers[valid, i, 1]
     assert np.corrcoef(pred, meas)[0, 1] > 0.5
+
+
+@pytest.mark.parametrize("fmt, match", [
+    ("avstim-track/2", r"'avstim-track/2'; this avstim reads 'avstim-track/1' — .*upgrade avstim or remake"),
+    ("avstim-face/1", r"'avstim-face/1'; .*not an avstim face track"),
+    ("", r"''; .*not an avstim face track"),
+    (None, None),  # files without the field (older ones) read as avstim-track/1
+])
+def test_track_file_format_is_checked(tmp_path, fmt, match):
+    rng = np.random.default_rng(1)
+    tr = FaceTrack(fps=25.0, face_pcs=rng.normal(size=(5, 2)), head_pose=np.zeros((5, 6)),
+                   pca_mean=rng.normal(size=(3, 3)), pca_basis=rng.normal(size=(2, 3, 3)), marker_names=("a", "b", "c"))
+    path = tr.save(tmp_path / "t.npz")
+    with np.load(path) as z:
+        d = {k: z[k] for k in z.files}
+    assert str(d.pop("format")) == "avstim-track/1"
+    if fmt is not None:
+        d["format"] = np.array(fmt)
+    np.savez(path, **d)
+    if match is None:
+        assert np.array_equal(FaceTrack.load(path).face_pcs, tr.face_pcs)
+    else:
+        with pytest.raises(AvstimError, match=r"t\.npz: field 'format' is " + match):
+            FaceTrack.load(path)
