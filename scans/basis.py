@@ -26,11 +26,24 @@ from scans.facemodel import FaceModel
 log = logging.getLogger(__name__)
 
 
+def check_variance(variance, option: str = "variance") -> float:
+    """``variance`` as the explained-variance fraction that picks the modes: 0 < v <= 1."""
+    try:
+        v = float(variance)
+    except (TypeError, ValueError):
+        v = float("nan")
+    if not (0.0 < v <= 1.0):
+        raise AvstimError(f"{option} {variance!r}: the explained-variance fraction must be in (0, 1] "
+                          "(e.g. 0.99 keeps the modes that explain 99 % of the postures' variance)")
+    return v
+
+
 def deformation_modes(offsets: np.ndarray, *, variance: float = 0.99, max_modes: int = 32):
     """PCA of posture offsets.
 
     offsets : (P, N, 3) float  -> modes (K, N, 3), singular values (K,), explained ratio (K,)
     """
+    check_variance(variance)
     offsets = np.asarray(offsets, dtype=np.float64)
     if offsets.ndim != 3 or offsets.shape[2] != 3 or offsets.shape[0] < 1:
         raise AvstimError(f"posture offsets have shape {offsets.shape}; expected (P, N, 3) with P >= 1")

@@ -14,7 +14,18 @@ import sys
 from pathlib import Path
 
 
+def _out(value, option: str, example: str):
+    from estimation.cliargs import output_file
+
+    return output_file(value, option, example=example)
+
+
 def cmd_build(args) -> int:
+    from scans.basis import check_variance
+
+    check_variance(args.variance, "--variance")
+    if args.out:
+        _out(args.out, "--out", "face.npz")
     if args.registered:
         from scans.fit import build_from_registered
 
@@ -37,25 +48,31 @@ def cmd_build(args) -> int:
 
 
 def _template(args):
+    from scans.intake import parse_units
     from scans.template import load_template
 
+    units = parse_units(args.template_units, "--template-units")
     fit_region = args.fit_region.split(",") if args.fit_region else None
-    return load_template(args.template, args.template_landmarks, units=args.template_units, fit_region=fit_region)
+    return load_template(args.template, args.template_landmarks, units=units, fit_region=fit_region)
 
 
-def _progress(args, folder):
+def _postures(args) -> list[str]:
+    """--postures (default: all of --scans) checked against the folder, before any registration."""
+    from scans.evaluate import check_postures
+
+    return check_postures(Path(args.scans), args.postures.split(",") if args.postures else None)
+
+
+def _progress(names):
     from tqdm import tqdm
 
-    from scans.evaluate import subject_postures
-
-    names = args.postures.split(",") if args.postures else subject_postures(Path(folder))
     bar = tqdm(total=len(names), desc="registering", unit="scan", file=sys.stderr)
 
     def step(name):
         bar.set_postfix_str(name)
         bar.update(1)
 
-    return names, bar, step
+    return bar, step
 
 
 def _nicp_factory(args):
@@ -70,8 +87,10 @@ def _nicp_factory(args):
 def cmd_fit(args) -> int:
     from scans.fit import fit_subject
 
+    _out(args.out, "--out", "registered.npz")
     tpl = _template(args)
-    names, bar, step = _progress(args, args.scans)
+    names = _postures(args)
+    bar, step = _progress(names)
     out = fit_subject(tpl, args.scans, args.out, postures=names, nicp_factory=_nicp_factory(args), progress=step,
                       workers=args.workers)
     bar.close()
@@ -82,8 +101,10 @@ def cmd_fit(args) -> int:
 def cmd_evaluate(args) -> int:
     from scans.evaluate import evaluate_subject, write_json
 
+    _out(args.json, "--json", "eval.json")
     tpl = _template(args)
-    names, bar, step = _progress(args, args.scans)
+    names = _postures(args)
+    bar, step = _progress(names)
     res = evaluate_subject(tpl, args.scans, postures=names, nicp_factory=_nicp_factory(args), progress=step,
                            workers=args.workers)
     bar.close()
@@ -99,12 +120,16 @@ def cmd_talk(args) -> int:
 
     from render.errors import AvstimError
     from scans.hero import contact_sheet, face_from_scan, scan_landmarks
-    from scans.intake import load_scan
+    from scans.intake import load_scan, parse_units
 
-    try:
-        units = float(args.units)
-    except ValueError:
-        units = args.units
+    # everything a user can get wrong is checked here, before the (long) registration
+    units = parse_units(args.units, "--units")
+    _out(args.out, "--out", "face.npz")
+    if args.sheet:
+        _out(args.sheet, "--sheet", "sheet.png")
+    if args.texture and not Path(args.texture).is_file():
+        raise AvstimError(f"--texture {args.texture}: file not found; pass the scan's albedo image (PNG/JPEG) "
+                          "or leave --texture out")
     mix = None
     if args.mix:
         try:

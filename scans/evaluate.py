@@ -50,6 +50,29 @@ def subject_postures(folder: Path) -> list[str]:
     return ["neutral"] + [n for n in names if n != "neutral"]
 
 
+def check_postures(folder: Path, names=None) -> list[str]:
+    """The postures to register, neutral first: ``names`` (default: every ``<posture>.ply`` of
+    ``folder``, :func:`subject_postures`), each checked to have its ``<posture>.ply`` and
+    ``<posture>.landmarks.json`` - before any registration, so that a misspelt posture fails
+    at once rather than after the neutral has been registered."""
+    folder = Path(folder)
+    available = subject_postures(folder)
+    if names is None:
+        names = available
+    names = [str(n).strip() for n in names if str(n).strip()]
+    names = ["neutral"] + [n for n in dict.fromkeys(names) if n != "neutral"]
+    missing = [n for n in names if n not in available]
+    if missing:
+        raise AvstimError(f"--postures: {', '.join(repr(n) for n in missing)} not in {folder} (no "
+                          f"{missing[0]}.ply); the postures there are {', '.join(available)}")
+    no_lm = [n for n in names if not (folder / f"{n}.landmarks.json").is_file()]
+    if no_lm:
+        fix = "" if "neutral" in no_lm else " or leave those postures out with --postures"
+        raise AvstimError(f"{folder / (no_lm[0] + '.landmarks.json')}: landmark file missing (postures without "
+                          f"one: {', '.join(no_lm)}); add {{\"landmarks\": {{name: [x, y, z]}}}} files{fix}")
+    return names
+
+
 def rigid_to(src_V: np.ndarray, dst_V: np.ndarray, idx: np.ndarray, n_iter: int = 4) -> Similarity:
     """Rigid transform src -> dst over vertices idx, trimmed: the 60% best-agreeing vertices
     (the parts of the face the posture did not move) decide."""
@@ -152,9 +175,7 @@ def register_subject(template, folder: Path, *, postures=None, nicp_factory=None
         1 registers them here, one after the other.  The result does not depend on it (up to
         floating-point summation order, ~1e-9 mm)."""
     folder = Path(folder)
-    names = postures or subject_postures(folder)
-    if names[0] != "neutral":
-        names = ["neutral"] + [n for n in names if n != "neutral"]
+    names = check_postures(folder, postures or None)
     if int(workers) < 1:
         raise AvstimError(f"workers={workers}: give 1 or more processes")
     first = _register_one(template, folder, "neutral", nicp_factory() if nicp_factory else NonRigidICP(), True, None)

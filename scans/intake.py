@@ -40,6 +40,28 @@ FACE_DIAG_MM = (80.0, 700.0)
 UV_ORIGINS = ("auto", "top", "bottom")
 
 
+def parse_units(units, option: str = "units") -> str | float:
+    """``units`` checked: 'auto', a name of :data:`UNIT_SCALE` or a positive finite number
+    (mm per file unit; a numeric string is converted).  Raises :class:`AvstimError` naming
+    ``option`` and the valid values otherwise."""
+    valid = f"valid values are {', '.join(UNIT_SCALE)}, 'auto' or a positive number (mm per file unit)"
+    if isinstance(units, str):
+        if units == "auto" or units in UNIT_SCALE:
+            return units
+        try:
+            value = float(units)
+        except ValueError:
+            raise AvstimError(f"{option} {units!r}: unknown unit; {valid}") from None
+    else:
+        try:
+            value = float(units)
+        except (TypeError, ValueError):
+            raise AvstimError(f"{option} {units!r}: not a unit; {valid}") from None
+    if not (np.isfinite(value) and value > 0):
+        raise AvstimError(f"{option} {units!r}: a scale must be positive and finite; {valid}")
+    return value
+
+
 @dataclass
 class Scan:
     """A cleaned scan.
@@ -186,13 +208,19 @@ def load_scan(path: str | os.PathLike, *, units: str | float = "mm", uv_origin: 
               max_hole_edges: int = 16, check_units: bool = True) -> Scan:
     """Read, clean and check one scan.
 
-    units : 'mm' | 'cm' | 'm' | 'dm' | 'in' | 'auto' | float (mm per file unit)
+    units : 'mm' | 'cm' | 'm' | 'dm' | 'in' | 'auto' | float (mm per file unit), see :func:`parse_units`
+    texture : albedo image; it must exist, and the scan must have UVs to map it (else AvstimError)
     uv_origin : 'auto' | 'top' | 'bottom' (which image row v = 0 is in the file)
     max_hole_edges : holes with at most this many border edges are closed (0: none)
     """
     path = Path(path)
     if uv_origin not in UV_ORIGINS:
         raise AvstimError(f"uv_origin={uv_origin!r}: valid values are {', '.join(UV_ORIGINS)}")
+    units = parse_units(units, "units")
+    tex = Path(texture) if texture is not None else None
+    if tex is not None and not tex.is_file():
+        raise AvstimError(f"{tex}: texture file not found; pass --texture with an existing image (PNG/JPEG) "
+                          "or leave it out")
     ms = read_mesh(path)
     m = ms.current_mesh()
     n0, f0 = m.vertex_number(), m.face_number()
@@ -235,6 +263,7 @@ def load_scan(path: str | os.PathLike, *, units: str | float = "mm", uv_origin: 
             report["hole_faces_added"] = ms.current_mesh().face_number() - before
         if uv is not None and ms.current_mesh().vertex_number() != n0:
             uv = None
+            report["uv_dropped_by_cleaning"] = True
             log.warning("%s: cleaning changed the vertex set; texture coordinates dropped", path)
     m = ms.current_mesh()
     if m.face_number() == 0:
@@ -254,8 +283,6 @@ def load_scan(path: str | os.PathLike, *, units: str | float = "mm", uv_origin: 
         scale = min(UNIT_SCALE.values(), key=lambda s: abs(np.log(diag * s / 250.0)))
         log.warning("%s: units guessed from the size (%.4g file units across) as %g mm per unit", path, diag, scale)
     elif isinstance(units, str):
-        if units not in UNIT_SCALE:
-            raise AvstimError(f"units={units!r}: valid values are {', '.join(UNIT_SCALE)}, 'auto' or a number")
         scale = UNIT_SCALE[units]
     else:
         scale = float(units)
@@ -274,7 +301,14 @@ def load_scan(path: str | os.PathLike, *, units: str | float = "mm", uv_origin: 
                                   f"with units={units!r}; a face is {lo:.0f}-{hi:.0f} mm: {hint}")
             raise AvstimError(f"{path}: the scan measures {diag:.1f} mm across; a face is {lo:.0f}-{hi:.0f} mm; "
                               "pass the right --units")
-    tex = Path(texture) if texture is not None else None
+    if tex is not None and uv is None:
+        if report.get("uv_dropped_by_cleaning"):
+            why, fix = ("cleaning changed its vertex set, which drops them",
+                        "repair the scan so that cleaning keeps every vertex (non-manifold edges, stray pieces)")
+        else:
+            why, fix = "the file has none", "pass a scan exported with UVs"
+        raise AvstimError(f"{tex}: the texture cannot be mapped: the scan {path} has no texture coordinates "
+                          f"(UVs; {why}); {fix}, or leave --texture out for an untextured face")
     if uv is not None:
         origin = uv_origin
         if tex is not None:

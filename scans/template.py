@@ -25,7 +25,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from render.errors import AvstimError
-from scans.intake import UNIT_SCALE, read_mesh
+from scans.intake import UNIT_SCALE, parse_units, read_mesh
 
 log = logging.getLogger(__name__)
 
@@ -121,6 +121,7 @@ def load_template(mesh_path: str | os.PathLike, landmarks_path: str | os.PathLik
                   fit_region: list[str] | None = None) -> Template:
     """Template from a mesh file + landmark file (see module doc). units as in load_scan."""
     mesh_path = Path(mesh_path)
+    units = parse_units(units, "template units")
     ms = read_mesh(mesh_path)
     m = ms.current_mesh()
     if m.face_number() == 0:

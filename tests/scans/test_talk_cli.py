@@ -110,3 +110,43 @@ def test_talk_with_too_few_landmarks_says_what_to_give(person, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "2 usable landmarks" in err and "at least 3" in err
     assert not (person / "out" / "face.npz").exists()
+
+
+def _plain_scan(d):
+    """A scan without texture coordinates (like scan-sim's neutral.ply)."""
+    sV, sF = face_like(subdiv=4)
+    return _obj(d / "plain.obj", sV, sF)
+
+
+def _under_a_file(d, name):
+    (d / "afile").write_text("")
+    return d / "afile" / name
+
+
+# (argv overrides given the fixture folder, expected one-line error); all before any registration
+TALK_CASES = [
+    ("missing texture", lambda d: {"--texture": d / "nope.png"}, "--texture {d}/nope.png: file not found"),
+    ("missing texture, scan without UVs", lambda d: {"--texture": d / "nope.png", "--scan": _plain_scan(d)},
+     "--texture {d}/nope.png: file not found"),
+    ("texture for a scan without UVs", lambda d: {"--scan": _plain_scan(d)},
+     "{d}/albedo.png: the texture cannot be mapped: the scan {d}/plain.obj has no texture coordinates"),
+    ("out under a file", lambda d: {"--out": _under_a_file(d, "t.npz")},
+     "--out {d}/afile/t.npz: {d}/afile is a file, not a folder"),
+    ("out is a folder", lambda d: {"--out": d}, "--out {d}: is an existing folder"),
+    ("sheet under a file", lambda d: {"--sheet": _under_a_file(d, "s.png")},
+     "--sheet {d}/afile/s.png: {d}/afile is a file"),
+    ("bad scan units", lambda d: {"--units": "parsec"}, "--units 'parsec': unknown unit; valid values are mm"),
+    ("bad template units", lambda d: {"--template-units": "furlong"}, "--template-units 'furlong': unknown unit"),
+]
+
+
+@pytest.mark.parametrize("name, over, match", TALK_CASES, ids=[c[0] for c in TALK_CASES])
+def test_talk_checks_options_before_registering(person, capsys, monkeypatch, name, over, match):
+    import scans.hero
+
+    monkeypatch.setattr(scans.hero, "talking_face",
+                        lambda *a, **k: pytest.fail("registration started before the bad option was reported"))
+    rc = main(_args(person, **over(person)))
+    err = capsys.readouterr().err
+    assert rc == 2 and match.format(d=person) in err and len(err.strip().splitlines()) == 1, err
+    assert not (person / "out").exists()
