@@ -49,6 +49,8 @@ def load_audio(path: str | os.PathLike, *, target_rate: float | None = None) -> 
     import soundfile as sf
 
     path = Path(path)
+    if path.is_dir():
+        raise AvstimError(f"{path}: is a folder, not an audio file; pass a .wav/.flac file")
     if not path.is_file():
         raise AvstimError(f"{path}: audio file not found; pass an existing .wav/.flac file")
     try:

@@ -386,6 +386,9 @@ def _parse_profile(spec) -> DisplayProfile:
     if isinstance(spec, dict):
         opts = {k: v for k, v in spec.items() if k != "profile"}
         name = str(spec.get("profile", ""))
+        if name.lower() not in DISPLAYS:
+            raise AvstimError(f"display profile {where}: field 'profile' is {spec.get('profile')!r}; use one of "
+                              f"{', '.join(DISPLAYS)}")
     else:
         text = str(spec)
         name, _, rest = text.partition(":")

@@ -116,6 +116,9 @@ def test_json_profile_file(tmp_path):
     assert prof.name == "gamma" and np.allclose(prof.gamma["k"], [3, 7, 1.5])
     again = display_profile(prof.spec())
     assert np.array_equal(again.encode(X)[0], prof.encode(X)[0])
+    p.write_text(json.dumps({"profile": "nope", "a": 0.2}))
+    with pytest.raises(AvstimError, match=r"psychopy.json.*field 'profile' is 'nope'; use one of srgb, bt1886"):
+        display_profile(p)
 
 
 BAD = [
