@@ -44,9 +44,25 @@ def cmd_demo(args) -> int:
 
 
 # ---------------------------------------------------------------------------- render
+_STIMULUS_ONLY = ("audio", "track", "face", "size", "stem", "out")
+_CALIBRATION_ONLY = ("json", "variant", "image")
+
+
+def _misplaced(args, names) -> list[str]:
+    return ["--" + n for n in names if getattr(args, n, None) not in (None, False)]
+
+
 def cmd_render(args) -> int:
     if args.target == "calibration":
+        bad = _misplaced(args, _STIMULUS_ONLY)
+        if bad:
+            raise AvstimError(f"avstim render calibration: {', '.join(bad)} do(es) not apply to the ColorChecker "
+                              "render (it has its own camera and size); leave them out")
         return cmd_calibration(args)
+    bad = _misplaced(args, _CALIBRATION_ONLY)
+    if bad:
+        raise AvstimError(f"avstim render: {', '.join(bad)} apply only to 'avstim render calibration'; leave them out "
+                          "(the stimulus's sidecar JSON is written next to the video)")
     from render.stimulus import render_stimulus
     from render.video import PRESETS
 

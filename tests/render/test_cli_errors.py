@@ -113,3 +113,17 @@ def test_demo_bad_audio(tmp_path, capsys):
     rc, err = _run(capsys, ["demo", "--audio", str(bad), "--out", str(out), "--size", "32x24", "--spp", "1"])
     assert rc == 2 and len(err) == 1 and "x.flac" in err[0]
     assert not out.exists() or list(out.iterdir()) == []
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["render", "calibration", "--size", "64x48"], r"render calibration: --size do\(es\) not apply"),
+    (["render", "calibration", "--audio", "a.wav", "--out", "o"], r"--audio, --out do\(es\) not apply"),
+    (["render", "--audio", "a.wav", "--out", "o", "--json", "r.json"], r"--json apply only to 'avstim render calibration'"),
+    (["render", "--audio", "a.wav", "--out", "o", "--image", "c.png", "--variant", "rgb"],
+     r"--variant, --image apply only to"),
+])
+def test_options_of_the_other_render_target_are_refused(capsys, argv, match):
+    import re
+
+    rc, err = _run(capsys, argv)
+    assert rc == 2 and len(err) == 1 and re.search(match, err[0]), err
