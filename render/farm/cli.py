@@ -20,15 +20,13 @@ def _progress_printer(quiet: bool):
 
 
 def cmd_run(args) -> int:
-    from render.farm.runner import run_job, write_summary
+    from render.farm.runner import run_job
 
     slurm_options = {"queue": args.slurm_queue, "account": args.slurm_account, "memory": args.slurm_memory,
                      "walltime": args.slurm_walltime}
     summary = run_job(args.job, scheduler=args.scheduler, workers=args.workers, slurm=args.slurm,
                       slurm_options=slurm_options, chunk_frames=args.chunk_frames, progress=not args.quiet,
-                      on_event=_progress_printer(args.quiet))
-    if args.json:
-        write_summary(args.json, summary)
+                      on_event=_progress_printer(args.quiet), summary_path=args.json)
     fps = summary["rendered_frames"] / summary["seconds"] if summary["seconds"] > 0 else 0.0
     print(f"avstim farm: {summary['stimuli']} stimuli; frames rendered {summary['rendered_frames']}, "
           f"skipped {summary['skipped_frames']} (verified); retried {summary['retried']}; failed {summary['failed']}; "

@@ -123,7 +123,16 @@ def _measured_track(st: Stimulus, fps: float):
     from estimation.models import load_pca, pca_rest
     from estimation.track import FaceTrack
 
-    with np.load(st.track, allow_pickle=False) as z:
+    fix = ("a track is a FaceTrack .npz (with pca_basis) or a GRID motion .npz (markers, head_pose, "
+           "marker_names, fps); fix track")
+    try:
+        z = np.load(st.track, allow_pickle=False)
+    except Exception as exc:  # noqa: BLE001 - spec.load_job checks this too; files can change in between
+        raise AvstimError(f"{st.track}: [[stimulus]] '{st.id}' track is not a track file "
+                          f"({exc.__class__.__name__}); {fix}") from None
+    if not hasattr(z, "files"):
+        raise AvstimError(f"{st.track}: [[stimulus]] '{st.id}' track is a single array, not a track file; {fix}")
+    with z:
         files = set(z.files)
         if "pca_basis" in files:
             track = FaceTrack.load(st.track)
@@ -139,8 +148,8 @@ def _measured_track(st: Stimulus, fps: float):
                               pca_basis=pca.components_, marker_names=names, source=f"measured: {st.track}",
                               rest=pca_rest(pca))
         else:
-            raise AvstimError(f"{st.track}: neither a FaceTrack (.npz with pca_basis) nor a GRID motion file "
-                              "(markers, head_pose); pass one of those as track")
+            raise AvstimError(f"{st.track}: [[stimulus]] '{st.id}' track is neither a FaceTrack (.npz with "
+                              "pca_basis) nor a GRID motion file (markers, head_pose); pass one of those as track")
     if abs(track.fps - fps) > 1e-9:
         raise AvstimError(f"{st.track}: the track is at {track.fps:g} fps but the job renders at {fps:g}; "
                           f"set [job] fps = {track.fps:g}")
@@ -300,16 +309,24 @@ def _stimulus_audio(job: Job, c, u: _Utterance, utts: dict, uid: str) -> StimPla
         speech = cond.place(src, n, int(round(shift_s * sr)))
         words = cond.shift_words(d.words, shift_s, duration)
     off = int(round(c.av_offset_ms * 1e-3 * sr))
+    heard_before_offset = bool(np.any(speech))
     speech = cond.place(speech, n, off)
     words = cond.shift_words(words, off / sr, duration)
     gain = 0.0
-    if not math.isinf(c.snr_db):
-        kind = c.noise if c.noise in ("white", "speech-shaped") else "file"
-        rng = cond.rng_for(job.seed, c.id, "noise")
-        noise = cond.make_noise(kind, n, sr, rng, speech=speech, path=noise_path(job, c.noise))
-        speech, gain = cond.mix_at_snr(speech, noise, c.snr_db)
-    else:
-        speech, gain = cond.mix_at_snr(speech, None, c.snr_db)
+    try:
+        if not math.isinf(c.snr_db):
+            kind = c.noise if c.noise in ("white", "speech-shaped") else "file"
+            rng = cond.rng_for(job.seed, c.id, "noise")
+            noise = cond.make_noise(kind, n, sr, rng, speech=speech, path=noise_path(job, c.noise))
+            speech, gain = cond.mix_at_snr(speech, noise, c.snr_db)
+        else:
+            speech, gain = cond.mix_at_snr(speech, None, c.snr_db)
+    except AvstimError as exc:
+        why = ""
+        if off and heard_before_offset and not np.any(speech):
+            why = (f" (av_offset_ms = {c.av_offset_ms:g} shifts all of its audio out of the "
+                   f"{duration:.3f} s excerpt; use a smaller offset or a longer excerpt)")
+        raise AvstimError(f"{job.path}: stimulus {c.id}: {exc}{why}") from None
     s = StimPlan(id=c.id, condition=c.values(), stimulus=c.stimulus, unit=uid, audio=speech, sample_rate=sr,
                  n_frames=u.n_frames, words=cond.spoken(words), video_words=cond.spoken(u.words), gain_db=gain)
     s.audio_sha256 = sha256_bytes(speech, sr)

@@ -92,8 +92,12 @@ def open_client(*, scheduler: str | None = None, workers: int | None = None, slu
     if scheduler and slurm:
         raise AvstimError("--scheduler and --slurm exclude each other; pass one of them")
     if scheduler:
+        check_scheduler_address(scheduler)
         try:
             client = Client(scheduler, timeout="20s")
+        except ValueError as exc:
+            raise AvstimError(f"--scheduler {scheduler}: not a scheduler address ({exc}); give it as "
+                              "tcp://HOST:PORT, e.g. tcp://127.0.0.1:8786") from None
         except (OSError, TimeoutError) as exc:
             raise AvstimError(f"--scheduler {scheduler}: cannot connect ({exc.__class__.__name__}: {exc}); "
                               "start one with 'dask scheduler' or leave --scheduler out for a local cluster") from None
@@ -113,8 +117,11 @@ def open_client(*, scheduler: str | None = None, workers: int | None = None, slu
         desc = f"SLURM ({workers or 2} jobs)"
     else:
         n = workers or max(1, min(2, os.cpu_count() or 1))
+        # the workers' own logs (a failed task's full Task(...) dump) only with --verbose; the
+        # driver logs one line per failed task
+        quiet = logging.getLogger().getEffectiveLevel() > logging.INFO
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, env=env,
-                               dashboard_address=":0", silence_logs=logging.ERROR)
+                               dashboard_address=":0", silence_logs=logging.CRITICAL if quiet else logging.ERROR)
         desc = f"local cluster ({n} worker processes x 1 thread)"
     client = Client(cluster)
     try:
@@ -122,6 +129,64 @@ def open_client(*, scheduler: str | None = None, workers: int | None = None, slu
     finally:
         client.close()
         cluster.close()
+
+
+def check_scheduler_address(address: str) -> None:
+    """``--scheduler`` must look like ``tcp://HOST:PORT`` (or another Dask comm scheme)."""
+    from distributed.comm.addressing import parse_address, parse_host_port
+
+    fix = "give the scheduler's address as tcp://HOST:PORT, e.g. tcp://127.0.0.1:8786"
+    if not address:
+        raise AvstimError(f"--scheduler {address!r}: empty; {fix}")
+    try:
+        scheme, loc = parse_address(address if "://" in address else f"tcp://{address}", strict=True)
+        if scheme in ("tcp", "tls", "ws", "wss", "ucx"):
+            host, port = parse_host_port(loc)
+            if not host or not port:
+                raise ValueError("missing host or port")
+    except (ValueError, TypeError) as exc:
+        raise AvstimError(f"--scheduler {address!r}: not a scheduler address ({exc}); {fix}") from None
+
+
+def check_output_file(path, what: str = "--json") -> Path:
+    """A file the run will write at the end (the summary): its folder must be a folder that
+    exists or can be made, and the file must not be a folder — checked before rendering."""
+    p = Path(path).expanduser().absolute()
+    if p.is_dir():
+        raise AvstimError(f"{what} {path}: is a folder; give a file name, e.g. {p / 'summary.json'}")
+    d = p.parent
+    while not d.exists() and d != d.parent:
+        d = d.parent
+    if not d.is_dir():
+        raise AvstimError(f"{what} {path}: {d} is a file, not a folder; choose a path in a folder")
+    if not os.access(d, os.W_OK | os.X_OK):
+        raise AvstimError(f"{what} {path}: cannot write in {d}; choose a folder you can write to")
+    return p
+
+
+def check_resources(job, client=None, desc: str = "") -> None:
+    """``[job] resources`` need workers that declare them, else every task waits forever.
+    The workers the farm starts (local cluster, SLURM) declare none; for an existing
+    cluster, some connected worker must offer them."""
+    if not job.resources:
+        return
+    from render.farm.tomlpos import Locator
+
+    where = f"{job.path}:{Locator(job.path.read_text(encoding='utf-8')).line('job', 'resources')}"
+    want = ", ".join(f"{k}={v:g}" for k, v in job.resources.items())
+    fix = (f"start workers with 'dask worker tcp://HOST:8786 --nthreads 1 --resources {want.replace(', ', ',')}' "
+           "and pass --scheduler tcp://HOST:8786, or remove [job] resources")
+    if client is None:
+        raise AvstimError(f"{where}: [job] resources = {{{want}}}: the workers of the {desc} declare no "
+                          f"resources, so no task could ever run; {fix}")
+    workers = client.scheduler_info().get("workers", {})
+    have = [w for w in workers.values()
+            if all(float((w.get("resources") or {}).get(k, 0)) >= float(v) for k, v in job.resources.items())]
+    if not have:
+        offered = sorted({f"{k}={v:g}" for w in workers.values() for k, v in (w.get("resources") or {}).items()})
+        raise AvstimError(f"{where}: [job] resources = {{{want}}}: none of the {len(workers)} workers of the "
+                          f"{desc} offers them (they offer: {', '.join(offered) or 'no resources'}), so no task "
+                          f"could run; {fix}")
 
 
 def _slurm_cluster_class():
@@ -151,42 +216,54 @@ def _chunks(frames: list[int], size: int) -> list[list[int]]:
 
 def run_job(job_path, *, scheduler: str | None = None, workers: int | None = None, slurm: bool = False,
             slurm_options: dict | None = None, chunk_frames: int | None = None, progress: bool = False,
-            client=None, on_event=None) -> dict:
+            client=None, on_event=None, summary_path=None) -> dict:
     """Run (or resume) a job; returns the summary dict (keys :data:`SUMMARY_KEYS` and more).
 
     client : an existing ``distributed.Client`` to use instead of starting a cluster.
     on_event : ``callable(kind, info)`` called in the driver after each manifest entry
         (kind 'frames' or 'stimulus') — for progress displays and tests.
+    summary_path : also write the summary as JSON there (checked before anything is rendered).
     """
     t0 = time.perf_counter()
     job = load_job(job_path)
     if slurm and scheduler:
         raise AvstimError("--scheduler and --slurm exclude each other; pass one of them")
+    if scheduler is not None:
+        check_scheduler_address(scheduler)
     if slurm:
         _slurm_cluster_class()
     if chunk_frames is not None and chunk_frames < 1:
         raise AvstimError(f"--chunk-frames {chunk_frames}: must be a positive integer")
+    if summary_path is not None:
+        check_output_file(summary_path)
+    if client is None and not scheduler:
+        check_resources(job, None, "SLURM cluster this run starts" if slurm else "local cluster this run starts")
     chunk = chunk_frames or job.chunk_frames
     plan = planmod.build(job)  # everything is checked before the first write
-    with _lock(job.out):
-        n_tmp = _clean_temp(job.out)
-        if n_tmp:
-            log.info("removed %d temporary file(s) left by an interrupted run", n_tmp)
-        manifest = Manifest(job.out / "manifest.jsonl")
-        try:
-            if client is not None:
-                summary = _execute(job, plan, manifest, client, "given client", chunk, progress, on_event, t0)
-            else:
-                with open_client(scheduler=scheduler, workers=workers, slurm=slurm,
-                                 slurm_options=slurm_options) as (c, d):
-                    summary = _execute(job, plan, manifest, c, d, chunk, progress, on_event, t0)
-        finally:
-            manifest.close()
-        # every task has finished: temp files still here belong to workers that died mid-write
-        n_tmp = _clean_temp(job.out)
-        if n_tmp:
-            log.info("removed %d temporary file(s) left by lost workers", n_tmp)
-        return summary
+    with contextlib.ExitStack() as stack:
+        if client is not None:
+            c, d = client, "given client"
+        else:
+            c, d = stack.enter_context(open_client(scheduler=scheduler, workers=workers, slurm=slurm,
+                                                   slurm_options=slurm_options))
+        if client is not None or scheduler:
+            check_resources(job, c, d)
+        with _lock(job.out):
+            n_tmp = _clean_temp(job.out)
+            if n_tmp:
+                log.info("removed %d temporary file(s) left by an interrupted run", n_tmp)
+            manifest = Manifest(job.out / "manifest.jsonl")
+            try:
+                summary = _execute(job, plan, manifest, c, d, chunk, progress, on_event, t0)
+            finally:
+                manifest.close()
+            # every task has finished: temp files still here belong to workers that died mid-write
+            n_tmp = _clean_temp(job.out)
+            if n_tmp:
+                log.info("removed %d temporary file(s) left by lost workers", n_tmp)
+    if summary_path is not None:
+        write_summary(summary_path, summary)
+    return summary
 
 
 def _execute(job, plan, manifest, client, desc, chunk, progress, on_event, t0) -> dict:
@@ -269,8 +346,12 @@ def _execute(job, plan, manifest, client, desc, chunk, progress, on_event, t0) -
     def stim_inputs(s, meta):
         u = plan.units[s.unit]
         shas = [frame_sha[s.unit][i] for i in range(u.n_frames)]
-        return planmod.sha256_bytes(u.inputs_sha256, shas, s.audio_sha256, job.video_preset, job.display,
+        return planmod.sha256_bytes(u.inputs_sha256, shas, s.audio_sha256, job.video_preset, display_key,
                                     plan.white, meta)
+
+    # a LUT / JSON display profile: its files' content, not only its name, decides the video
+    display_key = job.display if not job.display_files else [
+        job.display, [planmod.sha256_file(p) for p in job.display_files]]
 
     from render.video import PRESETS as VIDEO_PRESETS
 
@@ -289,7 +370,7 @@ def _execute(job, plan, manifest, client, desc, chunk, progress, on_event, t0) -
             task = {"id": s.id, "frames": [(str(out / "frames" / uid / f"{i:06d}.exr"), frame_sha[uid][i])
                                            for i in range(u.n_frames)],
                     "audio": s.audio, "sample_rate": s.sample_rate, "fps": job.fps, "width": plan.spec["width"],
-                    "height": plan.spec["height"], "preset": job.video_preset, "display": job.display,
+                    "height": plan.spec["height"], "preset": job.video_preset, "display": job.display_spec,
                     "white": plan.white, "video": str(out / "stimuli" / f"{s.id}.{ext}"),
                     "sidecar": str(out / "stimuli" / f"{s.id}.json"), "meta": meta}
             f = client.submit(W.mux_stimulus, task, key=f"avstim-mux-{run}-{s.id}", priority=1, **submit_kw)
@@ -304,7 +385,13 @@ def _execute(job, plan, manifest, client, desc, chunk, progress, on_event, t0) -
         kind, name, extra = futures.pop(f.key)
         if f.status != "finished":
             exc = f.exception()
-            log.error("%s task %s failed: %s: %s", kind, name, exc.__class__.__name__, exc)
+            what = f"stimulus {name}" if kind == "mux" else f"frames {extra[0]}..{extra[-1]} of unit {name}"
+            log.error("%s task failed (%s): %s: %s", kind, what, exc.__class__.__name__, exc)
+            if log.isEnabledFor(logging.INFO):
+                import traceback
+
+                tb = "".join(traceback.format_tb(f.traceback())) if f.traceback() is not None else ""
+                log.info("task %s failed on the worker:\n%s", f.key, tb.rstrip() or "(no traceback)")
             if kind == "frames":
                 failed_units.add(name)
                 failed_stims.update(s.id for s in by_unit.get(name, []))

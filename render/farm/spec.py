@@ -11,6 +11,7 @@ from __future__ import annotations
 import difflib
 import itertools
 import math
+import os
 import re
 import tomllib
 from dataclasses import dataclass, field
@@ -50,7 +51,7 @@ _JOB_KEYS = {
     "width": (lambda v: _is_int(v) and v >= 2 and v % 2 == 0, "an even positive integer", "width = 64"),
     "height": (lambda v: _is_int(v) and v >= 2 and v % 2 == 0, "an even positive integer", "height = 48"),
     "spp": (lambda v: _is_int(v) and v >= 1, "a positive integer (a square: 1, 4, 9, 16, ...)", "spp = 4"),
-    "display": (lambda v: isinstance(v, str), "a display profile name", 'display = "srgb"'),
+    "display": (lambda v: isinstance(v, str) and v != "", "a display profile string", 'display = "srgb"'),
     "video_preset": (lambda v: isinstance(v, str), "a video preset name", 'video_preset = "playback"'),
     "face": (lambda v: isinstance(v, str) and v != "", '"default" or a face model .npz path', 'face = "default"'),
     "chunk_frames": (lambda v: _is_int(v) and v >= 1, "a positive integer", f"chunk_frames = {DEFAULT_CHUNK}"),
@@ -126,7 +127,9 @@ class Job:
     width: int | None = None
     height: int | None = None
     spp: int | None = None
-    display: str = "srgb"
+    display: str = "srgb"  # as written in the job file (sidecars, inputs hash)
+    display_spec: str = "srgb"  # what render.output.display_profile parses (file paths resolved)
+    display_files: tuple = ()  # files the display profile reads (their content is hashed)
     video_preset: str = "playback"
     face: Path | None = None
     chunk_frames: int = DEFAULT_CHUNK
@@ -264,6 +267,7 @@ def validate(data: dict, path: Path, text: str) -> Job:
                    must_exist=None, write=True)
     if out == root:
         ck.fail(("job", "out"), "the output folder is the job's own folder", 'use a sub-folder, e.g. out = "out"')
+    _check_out_dir(ck, job_t.get("out", "out"), out)
     job = Job(path=path, root=root, out=out, name=job_t.get("name", _slug(path.stem)), read_roots=read_roots)
     for key in ("fps", "scene", "width", "height", "spp", "display", "video_preset", "chunk_frames", "seed",
                 "audio_align", "face_method", "head_method", "resources"):
@@ -271,6 +275,7 @@ def validate(data: dict, path: Path, text: str) -> Job:
             setattr(job, key, job_t[key])
     job.fps = float(job.fps)
     _check_names(ck, job_t, job)
+    _check_display(ck, job, allow_outside)
     if "face" in job_t and job_t["face"] != "default":
         job.face = _resolve(ck, ("job", "face"), job_t["face"], root, read_roots, allow_outside=allow_outside,
                             must_exist="file")
@@ -318,6 +323,8 @@ def validate(data: dict, path: Path, text: str) -> Job:
             if key in st:
                 paths[key] = _resolve(ck, (*w, key), st[key], root, read_roots, allow_outside=allow_outside,
                                       must_exist="file")
+        if "track" in paths:
+            _check_track(ck, (*w, "track"), st["track"], paths["track"], sid)
         if motion == "measured" and "track" not in paths:
             ck.fail((*w, "motion"), "motion = \"measured\" needs a recorded track",
                     'add track = "<FaceTrack or GRID motion .npz>" or use motion = "audio"')
@@ -439,15 +446,72 @@ def _check_align(ck, job: Job) -> None:
                         'add alignment = "<npz with word_labels, word_times>" to it or use audio_align = "onset"')
 
 
+def _check_out_dir(ck, text: str, out: Path) -> None:
+    """``out`` must be a folder or creatable as one (no regular file on the way)."""
+    p = out
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    if p.is_dir():
+        if not os.access(p, os.W_OK | os.X_OK):
+            ck.fail(("job", "out"), f"cannot create or write the output folder {out}: {p} is not writable",
+                    "choose a folder you can write to, or fix its permissions")
+        return
+    what = "is" if p == out else f"lies below {p}, which is"
+    ck.fail(("job", "out"), f"output folder '{text}' {what} a file, not a folder",
+            "move that file away or point out to a folder")
+
+
+def _check_track(ck, where: tuple, text: str, path: Path, sid: str) -> None:
+    """A track is a FaceTrack .npz (pca_basis) or a GRID motion .npz (markers, head_pose, ...)."""
+    import numpy as np
+
+    what = "a FaceTrack .npz (with pca_basis) or a GRID motion .npz (markers, head_pose, marker_names, fps)"
+    fix = f"pass {what} as track, e.g. a ../shared/data/grid_s1/<id>.npz"
+    try:
+        z = np.load(path, allow_pickle=False)
+    except Exception as exc:  # noqa: BLE001 - any unreadable file gets the same clear message
+        ck.fail(where, f"stimulus '{sid}': '{text}' is not a track file (not a NumPy .npz archive: "
+                f"{exc.__class__.__name__})", fix)
+    if not hasattr(z, "files"):
+        ck.fail(where, f"stimulus '{sid}': '{text}' is a single array (.npy), not a track file", fix)
+    with z:
+        files = set(z.files)
+    if "pca_basis" not in files and not {"markers", "head_pose", "marker_names", "fps"} <= files:
+        ck.fail(where, f"stimulus '{sid}': '{text}' is not a track file (it holds "
+                f"{', '.join(sorted(files)) or 'no arrays'})", fix)
+
+
+def _check_display(ck, job: Job, allow_outside: bool) -> None:
+    """Parse ``[job] display`` with the parser render uses (render.output.display_profile);
+    ``lut:PATH`` and ``.json`` paths are relative to the job file and confined like the other inputs."""
+    from render.output import display_profile
+
+    w = ("job", "display")
+    text = job.display
+    spec, files = text, []
+    name, _, rest = text.partition(":")
+    if name == "lut" and rest:
+        p = _resolve(ck, w, rest, job.root, job.read_roots, allow_outside=allow_outside, must_exist="file")
+        spec, files = f"lut:{p}", [p]
+    elif text.lower().endswith(".json"):
+        p = _resolve(ck, w, text, job.root, job.read_roots, allow_outside=allow_outside, must_exist="file")
+        spec, files = str(p), [p]
+    try:
+        prof = display_profile(spec)
+    except AvstimError as exc:
+        ck.fail(w, str(exc).rstrip("."), 'write e.g. display = "srgb", "bt1886:L_W=120,L_B=0.1", '
+                '"gamma:a=0,b=0,k=1,gamma=2.2", "lut:lut.txt" or "display.json" (paths relative to the job file)')
+    if prof.name == "lut" and prof.lut_path and Path(prof.lut_path) not in files:
+        files.append(Path(prof.lut_path))
+    job.display_spec, job.display_files = spec, tuple(files)
+
+
 def _check_names(ck, job_t: dict, job: Job) -> None:
-    from render.output import DISPLAYS
     from render.video import PRESETS
     from scenes import presets
 
     if job.scene not in presets.PRESETS:
         ck.fail(("job", "scene"), f"unknown scene preset '{job.scene}'", f"use one of {', '.join(sorted(presets.PRESETS))}")
-    if job.display not in DISPLAYS:
-        ck.fail(("job", "display"), f"unknown display profile '{job.display}'", f"use one of {', '.join(DISPLAYS)}")
     if job.video_preset not in PRESETS:
         ck.fail(("job", "video_preset"), f"unknown video preset '{job.video_preset}'", f"use one of {', '.join(PRESETS)}")
     from estimation.face import FACE_METHODS

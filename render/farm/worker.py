@@ -122,7 +122,8 @@ def mux_stimulus(task: dict) -> dict:
     its sidecar ``<id>.json``.
 
     task: id, frames [(path, sha256)], audio (n,), sample_rate, fps, width, height, preset,
-    display, white, video (mp4 path), sidecar (path), meta (dict for the sidecar).
+    display (a spec render.output.display_profile parses, paths absolute), white, video (mp4/mkv/mov
+    path), sidecar (path), meta (dict for the sidecar).
     """
     from render.output import display_profile, to_display
     from render.video import StimulusWriter, verify
@@ -148,8 +149,9 @@ def mux_stimulus(task: dict) -> dict:
     except BaseException:
         writer.abort()
         raise
+    # reference: the display frames' digests, so a lossless (archive) video is checked bit for bit
     problems, facts = verify(video, audio_samples=len(audio), sample_rate=int(task["sample_rate"]),
-                             fps=float(task["fps"]))
+                             fps=float(task["fps"]), reference=list(writer.frame_sha256))
     if problems:
         video.unlink(missing_ok=True)
         raise AvstimError(f"{video}: the muxed stimulus fails verification: {problems[0]}")
@@ -157,7 +159,8 @@ def mux_stimulus(task: dict) -> dict:
     sidecar = dict(task["meta"])
     sidecar.update({"clipped_fraction_max": clipped, "outputs": {video.name: sha},
                     "audio_samples": int(len(audio)), "audio_sample_rate": int(task["sample_rate"]),
-                    "fps": float(task["fps"]), "frame_count": int(facts["frames"])})
+                    "fps": float(task["fps"]), "frame_count": int(facts["frames"]),
+                    "frame_sha256": list(writer.frame_sha256)})  # 'avstim verify' checks an archive against them
     side_sha = _atomic_json(Path(task["sidecar"]), sidecar)
     return {"id": task["id"], "sha256": sha, "sidecar_sha256": side_sha, "frames": int(facts["frames"]),
             "pid": os.getpid(), "t_task": time.perf_counter() - t0, "wall": (wall0, time.time())}

@@ -4,6 +4,7 @@ import csv
 import hashlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -173,3 +174,151 @@ def test_slurm_without_dask_jobqueue_is_a_clear_error(tmp_path, arctic, capsys, 
 
 def _diff(a, b):
     return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+
+
+ONE = """\
+[job]
+out = "out"
+width = 32
+height = 24
+spp = 1
+face_method = "linear"
+head_method = "linear"
+{extra}
+
+[[stimulus]]
+id = "arctic"
+audio = "speech.wav"
+
+[conditions]
+head = ["none"]
+{conditions}
+"""
+
+
+def _one_job(farm, root, arctic, extra="", conditions=""):
+    return farm.make_job(root, arctic, text=ONE.format(extra=extra, conditions=conditions))
+
+
+def test_archive_preset_with_a_lut_display_is_bit_exact_to_its_frames(tmp_path, cluster_client, arctic, farm):
+    """video_preset = "archive" used to fail every mux ('no reference frames given'); the
+    FFV1 video must decode to exactly the display frames of its EXR frames under the LUT."""
+    import numpy as np
+
+    from render.cli import main
+    from render.farm.spec import load_job
+    from render.output import display_profile, read_exr, to_display
+    from scenes import presets
+
+    job = _one_job(farm, tmp_path / "arch", arctic, extra='video_preset = "archive"\ndisplay = "lut:lut.txt"')
+    (job.parent / "lut.txt").write_text("".join(f"{v / 10:.1f} {0.1 + 100 * (v / 10) ** 2.2:.4f}\n" for v in range(11)))
+    s = run_job(job, client=cluster_client)
+    assert s["failed"] == 0 and s["stimuli"] == 1
+    out = job.parent / "out"
+    video = out / "stimuli" / "arctic.mkv"
+    side = json.loads(video.with_suffix(".json").read_text())
+    assert side["display"] == "lut:lut.txt" and len(side["frame_sha256"]) == N_FRAMES
+    j = load_job(job)
+    spec = presets.get(j.scene, width=j.width, height=j.height, spp=j.spp, fps=j.fps)
+    white = float(presets.reference_white(spec).mean())
+    lut = display_profile(f"lut:{job.parent / 'lut.txt'}")
+    exrs = sorted((out / "frames" / "arctic_head-none").glob("*.exr"))
+    rgb = [(lambda im: im[0] if isinstance(im, tuple) else im)(read_exr(p)) for p in exrs]
+    want = [to_display(x, white=white, display=lut)[0] for x in rgb]
+    problems, facts = verify(video, audio_samples=side["audio_samples"], sample_rate=side["audio_sample_rate"],
+                             fps=side["fps"], reference=want)
+    assert problems == [] and facts["bit_exact"] and facts["vcodec"] == "ffv1"
+    srgb = [to_display(x, white=white, display="srgb")[0] for x in rgb]
+    assert any(not np.array_equal(a, b) for a, b in zip(want, srgb)), "the LUT was not applied"
+    assert main(["verify", str(video)]) == 0  # 'avstim verify' checks it against the sidecar's frame hashes
+
+
+def test_resources_no_local_worker_offers_fail_fast(tmp_path, arctic, farm):
+    """resources = { GPU = 1 } on the local cluster used to wait at frames 0% forever."""
+    job = _one_job(farm, tmp_path / "gpu", arctic, extra="resources = { GPU = 1 }")
+    env = dict(os.environ, AVSTIM_THREADS="1", OMP_NUM_THREADS="1")
+    p = subprocess.run([sys.executable, "-m", "render.cli", "farm", "run", str(job), "--quiet"], env=env,
+                       capture_output=True, text=True, timeout=120)  # a hang fails here
+    err = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(err) == 1, p.stderr
+    assert f"{job.resolve()}:8: [job] resources = {{GPU=1}}" in err[0]
+    assert "--resources GPU=1" in err[0] and "--scheduler tcp://" in err[0]
+    assert not (job.parent / "out").exists()
+
+
+def test_resources_no_worker_of_a_given_cluster_offers_fail_fast(tmp_path, cluster_client, arctic, farm):
+    import threading
+
+    from render.errors import AvstimError
+
+    job = _one_job(farm, tmp_path / "gpu2", arctic, extra="resources = { GPU = 1 }")
+    got = []
+    t = threading.Thread(target=lambda: got.append(_raised(lambda: run_job(job, client=cluster_client))), daemon=True)
+    t.start()
+    t.join(120)
+    assert not t.is_alive(), "run_job waited for workers with a GPU resource"
+    assert isinstance(got[0], AvstimError), got
+    assert re.search(r"none of the 2 workers of the given client offers them \(they offer: no resources\)",
+                     str(got[0]))
+    assert not (job.parent / "out").exists()
+
+
+def _raised(fn):
+    try:
+        fn()
+    except Exception as exc:  # noqa: BLE001 - the test inspects it
+        return exc
+    return None
+
+
+@pytest.mark.parametrize("address", ["nonsense", "tcp://host", "tcp://host:port", ""])
+def test_bad_scheduler_address_is_a_clear_error(tmp_path, arctic, capsys, farm, address):
+    from render.cli import main
+
+    job = _one_job(farm, tmp_path / "sched", arctic)
+    assert main(["farm", "run", str(job), "--scheduler", address, "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("avstim: error: --scheduler ")
+    assert "tcp://HOST:PORT" in err[0] and "8786" in err[0]
+    assert not (job.parent / "out").exists()
+
+
+@pytest.mark.parametrize("where,match", [
+    ("afile/s.json", r"--json .*afile/s.json: .*afile is a file, not a folder"),
+    (".", r"--json .*: is a folder; give a file name"),
+])
+def test_unwritable_json_summary_fails_before_rendering(tmp_path, arctic, capsys, farm, where, match):
+    from render.cli import main
+
+    job = _one_job(farm, tmp_path / "js", arctic)
+    (tmp_path / "afile").write_text("x")
+    assert main(["farm", "run", str(job), "--quiet", "--json", str(tmp_path / where)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and re.search(match, err[0]), err
+    assert not (job.parent / "out").exists()  # nothing rendered
+
+
+def test_quiet_failed_task_prints_one_line(tmp_path, arctic, farm):
+    """A failing task used to dump ~17 lines of Dask 'Compute Failed' / Task(...) per attempt."""
+    job = _one_job(farm, tmp_path / "fail", arctic)
+    (job.parent / "out" / "stimuli" / "arctic.mp4").mkdir(parents=True)  # the video cannot be published
+    env = dict(os.environ, AVSTIM_THREADS="1", OMP_NUM_THREADS="1")
+    p = subprocess.run([sys.executable, "-m", "render.cli", "farm", "run", str(job), "--quiet", "--workers", "1"],
+                       env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 1, p.stderr
+    err = p.stderr.strip().splitlines()
+    failed = [line for line in err if "task failed" in line]
+    assert len(failed) == 1 and "mux task failed (stimulus arctic): IsADirectoryError" in failed[0], p.stderr
+    assert "Task(" not in p.stderr and "Compute Failed" not in p.stderr and "Traceback" not in p.stderr
+    assert len(err) == 2 and err[1].startswith("avstim: error: 1 stimuli failed (arctic)"), p.stderr
+
+
+def test_silent_stimulus_error_names_the_stimulus_and_the_offset(tmp_path, arctic, farm):
+    from render.errors import AvstimError
+    from render.farm import plan as planmod
+    from render.farm.spec import load_job
+
+    job = _one_job(farm, tmp_path / "silent", arctic, conditions="snr_db = [0]\nav_offset_ms = [0, 1000]")
+    with pytest.raises(AvstimError, match=r"job.toml: stimulus arctic_off-1000: cannot set an SNR on a silent "
+                       r"stimulus.*av_offset_ms = 1000 shifts all of its audio out of the 0.400 s excerpt"):
+        planmod.build(load_job(job))

@@ -54,6 +54,33 @@ BAD = [
     ("measured head without track", ('"other:b"]', '"measured"]'), "head =", r"no measured motion"),
     ("odd width", ("width = 32", "width = 33"), "width = 33", r"even positive integer"),
     ("non-square spp", ("spp = 1", "spp = 2"), "spp = 2", r"not a square.*use 1 or 4"),
+    # display: parsed by render.output.display_profile at check time (not first at the mux step)
+    ("display gamma without parameters", ("spp = 1", 'spp = 1\ndisplay = "gamma"'), 'display = "gamma"',
+     r"\[job\] display: .*missing a, b, k, gamma.*write e\.g\. display ="),
+    ("display lut without a file", ("spp = 1", 'spp = 1\ndisplay = "lut"'), 'display = "lut"',
+     r"\[job\] display: .*give the file, as lut:PATH"),
+    ("display lut file missing", ("spp = 1", 'spp = 1\ndisplay = "lut:nope.txt"'), 'display = "lut:nope.txt"',
+     r"\[job\] display: file 'nope.txt' not found.*relative to the job file"),
+    ("display lut not a table", ("spp = 1", 'spp = 1\ndisplay = "lut:job.toml"'), 'display = "lut:job.toml"',
+     r"\[job\] display: .*job.toml: colour-science cannot read it as a LUT"),
+    ("display json missing", ("spp = 1", 'spp = 1\ndisplay = "disp.json"'), 'display = "disp.json"',
+     r"\[job\] display: file 'disp.json' not found"),
+    ("display bad number", ("spp = 1", 'spp = 1\ndisplay = "bt1886:L_W=x"'), 'display = "bt1886:L_W=x"',
+     r"\[job\] display: .*L_W='x' is not a number"),
+    ("display unknown", ("spp = 1", 'spp = 1\ndisplay = "rec2020"'), 'display = "rec2020"',
+     r"\[job\] display: display profile 'rec2020' is not known.*lut:PATH"),
+    ("display lut escaping root", ("spp = 1", 'spp = 1\ndisplay = "lut:../lut.txt"'), 'display = "lut:../lut.txt"',
+     r"\[job\] display: path '../lut.txt' resolves to .*outside the job's root"),
+    # a track must be a track file (was: numpy's 'pickled (object) data' ValueError at run time)
+    ("track not a track file", ('id = "a"\naudio = "speech.wav"',
+                                'id = "a"\naudio = "speech.wav"\nmotion = "measured"\ntrack = "speech.wav"'),
+     'track = "speech.wav"',
+     r"\[\[stimulus\]\] #1 track: stimulus 'a': 'speech.wav' is not a track file.*FaceTrack .npz.*GRID motion"),
+    # out must be (or become) a folder (was: FileExistsError in the runner's lock)
+    ("out is a file", ('out = "out"', 'out = "speech.wav"'), 'out = "speech.wav"',
+     r"\[job\] out: output folder 'speech.wav' is a file, not a folder"),
+    ("out below a file", ('out = "out"', 'out = "speech.wav/out"'), 'out = "speech.wav/out"',
+     r"\[job\] out: output folder 'speech.wav/out' lies below .*speech.wav, which is a file"),
 ]
 
 
@@ -96,6 +123,43 @@ def test_good_job_expands_the_product(tmp_path, arctic, farm):
     assert "a_head-other-b_snr-m5p5_off-m40_audio-b" in ids
     assert job.conditions[0].snr_db == math.inf and job.out == (tmp_path / "j" / "out").resolve()
     assert job.stimulus("b").start_s == 0.1
+
+
+LUT_ROWS = "".join(f"{v / 10:.1f} {0.1 + 100 * (v / 10) ** 2.2:.4f}\n" for v in range(11))
+
+# every display form `avstim render --display` takes; file paths are relative to the job file
+DISPLAY_FORMS = [
+    ("srgb", "srgb"),
+    ("bt1886:L_W=120,L_B=0.1", "bt1886"),
+    ("gamma:a=0,b=0,k=1,gamma=2.2", "gamma"),
+    ("lut:lut.txt", "lut"),
+    ("disp.json", "lut"),
+    ("screens/disp.json", "lut"),
+]
+
+
+@pytest.mark.parametrize("display,profile", DISPLAY_FORMS, ids=[d[0] for d in DISPLAY_FORMS])
+def test_every_render_display_form_is_accepted(tmp_path, arctic, monkeypatch, display, profile, farm):
+    import json
+
+    from render.output import display_profile
+
+    root = tmp_path / "j"
+    job = farm.make_job(root, arctic, text=GOOD.replace("spp = 1", f'spp = 1\ndisplay = "{display}"'))
+    (root / "lut.txt").write_text(LUT_ROWS)
+    (root / "disp.json").write_text(json.dumps({"profile": "lut", "lut": "lut.txt"}))
+    (root / "screens").mkdir()
+    (root / "screens" / "disp.json").write_text(json.dumps({"profile": "lut", "lut": "../lut.txt"}))
+    monkeypatch.chdir(tmp_path)  # relative paths must not depend on the working folder
+    j = load_job(job)
+    assert j.display == display
+    prof = display_profile(j.display_spec)
+    assert prof.name == profile
+    if profile == "lut":
+        assert prof.lut_path == str((root / "lut.txt").resolve())
+        assert (root / "lut.txt").resolve() in j.display_files
+    if display == "bt1886:L_W=120,L_B=0.1":
+        assert (prof.L_W, prof.L_B) == (120.0, 0.1)
 
 
 def test_condition_id_names_only_given_axes():
