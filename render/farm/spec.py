@@ -522,7 +522,7 @@ def _check_names(ck, job_t: dict, job: Job) -> None:
         if v is not None and v not in valid:
             ck.fail(("job", key), f"unknown estimator '{v}'", f"use one of {', '.join(valid)}")
     if job.spp is not None and math.isqrt(job.spp) ** 2 != job.spp:
-        ck.fail(("job", "spp"), f"{job.spp} is not a square (the stratified sampler rounds it)",
+        ck.fail(("job", "spp"), f"{job.spp} is not a square (the preset's grid samplers would round it up)",
                 f"use {math.isqrt(job.spp) ** 2 or 1} or {(math.isqrt(job.spp) + 1) ** 2}")
 
 
