@@ -7,7 +7,8 @@ frame count never depends on a condition.
 
 SNR: ``10 log10(P_speech / P_noise)``, powers being mean squares over the whole stimulus
 (after dubbing and offset).  If the mix would clip, the whole mix is scaled down (the SNR
-is unchanged) and the gain is reported.  Noise is deterministic: its random generator is
+is unchanged) and the gain is reported; with ``speech_level_dbfs`` the speech is first
+brought to that RMS level in every stimulus and a clipping mix is an error instead.  Noise is deterministic: its random generator is
 seeded from the job seed and the stimulus id.
 
 * ``white``: Gaussian white noise;
@@ -118,17 +119,42 @@ def make_noise(kind: str, n: int, sr: int, rng: np.random.Generator, *, speech: 
     raise AvstimError(f"noise kind {kind!r} is not known; valid: white, speech-shaped, file")
 
 
-def mix_at_snr(speech: np.ndarray, noise: np.ndarray, snr_db: float) -> tuple[np.ndarray, float]:
-    """speech + noise scaled to ``snr_db``; returns (mix, gain dB applied to avoid clipping)."""
+def mix_at_snr(speech: np.ndarray, noise: np.ndarray, snr_db: float, *,
+               speech_level_dbfs: float | None = None) -> tuple[np.ndarray, float]:
+    """speech + noise scaled to ``snr_db``; returns (mix, gain dB applied).
+
+    ``speech_level_dbfs`` None: the speech as recorded; if the mix would clip, the whole mix
+    is scaled down (the SNR is kept) and that gain is returned.  A level (dBFS, RMS over the
+    whole stimulus, 0 dBFS = RMS 1): the speech is first scaled to it, so its level is the
+    same in every stimulus and condition (level-matched designs), and a mix that would clip
+    is an error instead of being scaled (which would change the speech level); the gain
+    returned is the speech's.
+    """
     speech = np.asarray(speech, dtype=np.float64)
+    ps = float(np.mean(speech ** 2)) if len(speech) else 0.0
+    pre = 1.0
+    if speech_level_dbfs is not None:
+        if ps <= 0:
+            raise AvstimError("cannot bring a silent stimulus to speech_level_dbfs; check the audio file and "
+                              "start_s/end_s")
+        pre = 10 ** (speech_level_dbfs / 20) / math.sqrt(ps)
+        speech = speech * pre
+        ps = ps * pre * pre
     if math.isinf(snr_db):
         mix = speech.copy()
     else:
-        ps, pn = np.mean(speech ** 2), np.mean(noise ** 2)
+        pn = np.mean(noise ** 2)
         if ps <= 0:
             raise AvstimError("cannot set an SNR on a silent stimulus; check the audio file and start_s/end_s")
         mix = speech + noise * math.sqrt(ps / (pn * 10 ** (snr_db / 10)))
     peak = float(np.max(np.abs(mix))) if len(mix) else 0.0
+    if speech_level_dbfs is not None:
+        if peak > 0.999:
+            top = speech_level_dbfs - 20 * math.log10(peak / 0.999)
+            raise AvstimError(f"at speech_level_dbfs = {speech_level_dbfs:g} the mix (SNR {snr_db:g} dB) peaks at "
+                              f"{peak:.3f} and would clip; lower speech_level_dbfs to {math.floor(top * 10) / 10:g} "
+                              "or below")
+        return mix, 20 * math.log10(pre)
     gain = 1.0
     if peak > 0.999:
         gain = 0.999 / peak

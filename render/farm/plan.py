@@ -318,9 +318,9 @@ def _stimulus_audio(job: Job, c, u: _Utterance, utts: dict, uid: str) -> StimPla
             kind = c.noise if c.noise in ("white", "speech-shaped") else "file"
             rng = cond.rng_for(job.seed, c.id, "noise")
             noise = cond.make_noise(kind, n, sr, rng, speech=speech, path=noise_path(job, c.noise))
-            speech, gain = cond.mix_at_snr(speech, noise, c.snr_db)
+            speech, gain = cond.mix_at_snr(speech, noise, c.snr_db, speech_level_dbfs=job.speech_level_dbfs)
         else:
-            speech, gain = cond.mix_at_snr(speech, None, c.snr_db)
+            speech, gain = cond.mix_at_snr(speech, None, c.snr_db, speech_level_dbfs=job.speech_level_dbfs)
     except AvstimError as exc:
         why = ""
         if off and heard_before_offset and not np.any(speech):

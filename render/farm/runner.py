@@ -451,6 +451,13 @@ def _execute(job, plan, manifest, client, desc, chunk, progress, on_event, t0) -
 
 
 def _sidecar_meta(job, plan, s, variants) -> dict:
+    meta = _sidecar_meta_base(job, plan, s, variants)
+    if job.speech_level_dbfs is not None:  # only when set: older outputs keep their inputs hash
+        meta["speech_level_dbfs"] = float(job.speech_level_dbfs)
+    return meta
+
+
+def _sidecar_meta_base(job, plan, s, variants) -> dict:
     return {"format": "avstim-stimulus/1", "job": job.name, "id": s.id, "stimulus": s.stimulus, "unit": s.unit,
             "conditions": _jsonable(s.condition), "audio_align": job.audio_align, "mix_gain_db": round(s.gain_db, 6),
             "words": _words(s.words), "video_words": _words(s.video_words),

@@ -56,6 +56,8 @@ _JOB_KEYS = {
     "face": (lambda v: isinstance(v, str) and v != "", '"default" or a face model .npz path', 'face = "default"'),
     "chunk_frames": (lambda v: _is_int(v) and v >= 1, "a positive integer", f"chunk_frames = {DEFAULT_CHUNK}"),
     "seed": (lambda v: _is_int(v) and v >= 0, "a non-negative integer", "seed = 0"),
+    "speech_level_dbfs": (lambda v: _is_num(v) and -80 <= v <= 0, "a number of dBFS between -80 and 0",
+                          "speech_level_dbfs = -26"),
     "audio_align": (lambda v: isinstance(v, str), '"onset", "start" or "word:N"', 'audio_align = "onset"'),
     "face_method": (lambda v: isinstance(v, str), "a face estimator name", 'face_method = "context-ridge"'),
     "head_method": (lambda v: isinstance(v, str), "a head estimator name", 'head_method = "context-ridge"'),
@@ -134,6 +136,7 @@ class Job:
     face: Path | None = None
     chunk_frames: int = DEFAULT_CHUNK
     seed: int = 0
+    speech_level_dbfs: float | None = None  # every stimulus's speech at this RMS level (None: as recorded)
     audio_align: str = "onset"
     face_method: str | None = None
     head_method: str | None = None
@@ -270,7 +273,7 @@ def validate(data: dict, path: Path, text: str) -> Job:
     _check_out_dir(ck, job_t.get("out", "out"), out)
     job = Job(path=path, root=root, out=out, name=job_t.get("name", _slug(path.stem)), read_roots=read_roots)
     for key in ("fps", "scene", "width", "height", "spp", "display", "video_preset", "chunk_frames", "seed",
-                "audio_align", "face_method", "head_method", "resources"):
+                "speech_level_dbfs", "audio_align", "face_method", "head_method", "resources"):
         if key in job_t:
             setattr(job, key, job_t[key])
     job.fps = float(job.fps)

@@ -89,3 +89,47 @@ def test_silent_stimulus_with_snr_is_an_error():
     with pytest.raises(AvstimError, match="silent"):
         cond.mix_at_snr(np.zeros(10), np.ones(10), 0.0)
     assert cond.mix_at_snr(np.zeros(10), None, math.inf)[1] == 0.0
+
+
+@pytest.mark.parametrize("kind", ["white", "speech-shaped"])
+def test_speech_level_is_the_same_in_every_snr_condition(speech, kind):
+    """Level-matched design: with speech_level_dbfs the speech part of every mix has that RMS
+    (not a per-condition clip gain), and the noise sits at the SNR below it."""
+    from render.errors import AvstimError
+
+    x, sr = speech
+    noise = cond.make_noise(kind, len(x), sr, cond.rng_for(0, "s", "noise"), speech=x)
+    levels = []
+    for snr in (math.inf, 10.0, 0.0, -6.0):
+        mix, gain = cond.mix_at_snr(x, noise, snr, speech_level_dbfs=-30.0)
+        s = x * 10 ** (gain / 20)  # the speech part of the mix
+        levels.append(10 * np.log10(np.mean(s ** 2)))
+        if not math.isinf(snr):
+            assert 10 * np.log10(np.mean(s ** 2) / np.mean((mix - s) ** 2)) == pytest.approx(snr, abs=1e-6)
+    assert np.allclose(levels, -30.0, atol=1e-9)
+    # a level whose mix would clip is an error that says how low to go, not a silent gain change
+    with pytest.raises(AvstimError, match=r"speech_level_dbfs = -3 the mix \(SNR -6 dB\) peaks at .* lower "
+                                          r"speech_level_dbfs to -\d+(\.\d)? or below"):
+        cond.mix_at_snr(x, noise, -6.0, speech_level_dbfs=-3.0)
+    with pytest.raises(AvstimError, match="silent stimulus to speech_level_dbfs"):
+        cond.mix_at_snr(np.zeros(10), None, math.inf, speech_level_dbfs=-20.0)
+
+
+def test_job_speech_level_reaches_every_stimulus_plan(tmp_path, arctic):
+    """speech_level_dbfs in [job] sets the speech RMS of every planned stimulus (all SNRs, offsets)."""
+    from conftest import JOB, make_job
+
+    from render.farm import plan as planmod
+    from render.farm.spec import load_job
+
+    text = JOB.format(chunk=4).replace("spp = 1\n", "spp = 1\nspeech_level_dbfs = -32\n")
+    plan = planmod.build(load_job(make_job(tmp_path, arctic, text=text)))
+    assert len(plan.stimuli) == 8
+    x = None
+    for s in plan.stimuli:
+        if s.condition["snr_db"] == math.inf and s.condition["av_offset_ms"] == 0:
+            x = s.audio
+            assert 10 * np.log10(np.mean(s.audio ** 2)) == pytest.approx(-32.0, abs=1e-9)
+    assert x is not None
+    gains = {s.gain_db for s in plan.stimuli if s.condition["av_offset_ms"] == 0}
+    assert len(gains) == 1  # one speech gain for every SNR condition of the utterance
