@@ -115,15 +115,14 @@ def test_speech_level_is_the_same_in_every_snr_condition(speech, kind):
         cond.mix_at_snr(np.zeros(10), None, math.inf, speech_level_dbfs=-20.0)
 
 
-def test_job_speech_level_reaches_every_stimulus_plan(tmp_path, arctic):
+def test_job_speech_level_reaches_every_stimulus_plan(tmp_path, arctic, farm):
     """speech_level_dbfs in [job] sets the speech RMS of every planned stimulus (all SNRs, offsets)."""
-    from conftest import JOB, make_job
-
     from render.farm import plan as planmod
     from render.farm.spec import load_job
 
-    text = JOB.format(chunk=4).replace("spp = 1\n", "spp = 1\nspeech_level_dbfs = -32\n")
-    plan = planmod.build(load_job(make_job(tmp_path, arctic, text=text)))
+    job = farm.make_job(tmp_path, arctic)
+    job.write_text(job.read_text().replace("spp = 1\n", "spp = 1\nspeech_level_dbfs = -32\n"))
+    plan = planmod.build(load_job(job))
     assert len(plan.stimuli) == 8
     x = None
     for s in plan.stimuli:
