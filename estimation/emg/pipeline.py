@@ -64,7 +64,9 @@ def track_from_recording(rec, *, fps: float | None = None, method: str | None = 
             log.info("%s: starting from the measured face of frames 0 and 1", rec.source)
     pcs = est.simulate(E, y0)[0]
     if abs(out_fps - model_fps) > 1e-9:
-        n_out = int(np.floor(times[-1] * out_fps + 1e-9)) + 1
+        # as many frames as the audio path gives the same duration (round(duration x fps)),
+        # the last ones holding the final estimate when they fall after the last model frame
+        n_out = max(int(round(dur * out_fps)), int(np.floor(times[-1] * out_fps + 1e-9)) + 1)
         t_out = np.arange(n_out) / out_fps
         pcs = np.stack([np.interp(t_out, times, pcs[:, k]) for k in range(pcs.shape[1])], axis=1)
         log.info("resampled the estimate from %g to %g fps", model_fps, out_fps)

@@ -106,7 +106,9 @@ def test_track_from_emg_npz_edf(emg_dir, tmp_path):
     p = tmp_path / "take.edf"
     highlevel.write_edf(str(p), np.ascontiguousarray(x.T[::-1]), hdr[::-1])  # channels in another order
     te = track_from_emg(p, fps=50)
-    assert te.fps == 50 and te.face_pcs.shape[0] == 149
+    assert te.fps == 50 and te.face_pcs.shape[0] == 150  # round(3.0 s x 50), what the audio needs
+    for fps in (24.0, 30.0, 60.0, 30000 / 1001):
+        assert track_from_emg(p, fps=fps).n_frames >= round(fps * x.shape[0] / 1000.0)
     # no motion in the EDF: neutral start, so compare with the npz track after its start-up
     assert np.corrcoef(te.face_pcs[40::2, 0], tr.face_pcs[20:, 0])[0, 1] > 0.9
 
