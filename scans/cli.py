@@ -117,6 +117,7 @@ def cmd_evaluate(args) -> int:
 
 def cmd_talk(args) -> int:
     import json
+    import math
 
     from render.errors import AvstimError
     from scans.hero import contact_sheet, face_from_scan, scan_landmarks
@@ -127,6 +128,11 @@ def cmd_talk(args) -> int:
     _out(args.out, "--out", "face.npz")
     if args.sheet:
         _out(args.sheet, "--sheet", "sheet.png")
+        if Path(args.sheet).suffix.lower() not in (".png", ".jpg", ".jpeg", ".exr"):
+            raise AvstimError(f"--sheet {args.sheet}: the contact sheet is an image; end the name in .png, .jpg or "
+                              ".exr")
+    if not (64 <= args.texture_size <= 16384):
+        raise AvstimError(f"--texture-size {args.texture_size}: give 64 to 16384 texels (default 2048)")
     if args.texture and not Path(args.texture).is_file():
         raise AvstimError(f"--texture {args.texture}: file not found; pass the scan's albedo image (PNG/JPEG) "
                           "or leave --texture out")
@@ -137,6 +143,12 @@ def cmd_talk(args) -> int:
         except (OSError, ValueError) as exc:
             raise AvstimError(f"{args.mix}: --mix must be a JSON file {{posture: {{expression: weight}}}} "
                               f"({exc.__class__.__name__})") from None
+        ok = isinstance(mix, dict) and mix and all(
+            isinstance(v, dict) and v and all(isinstance(w, (int, float)) and not isinstance(w, bool)
+                                              and math.isfinite(w) for w in v.values()) for v in mix.values())
+        if not ok:
+            raise AvstimError(f"{args.mix}: --mix must map each posture to {{expression: weight}} with numeric "
+                              'weights, e.g. {"open": {"jawOpen": 0.6}}')
     tpl = _template(args)
     scan = load_scan(args.scan, units=units, uv_origin=args.uv_origin, texture=args.texture)
     lm = scan_landmarks(tpl, scan, args.landmarks)

@@ -320,7 +320,7 @@ SHEET_POSTURES = ("neutral", "jawOpen", "mouthFunnel", "mouthPucker", "mouthSmil
 
 
 def contact_sheet(face: FaceModel, postures: dict, out_png: Path, *, names=SHEET_POSTURES, width: int = 192,
-                  height: int = 240, spp: int = 32, scene: str = "perception", base_dir=None) -> Path:
+                  height: int = 240, spp: int = 36, scene: str = "perception", base_dir=None) -> Path:
     """Render the face in each posture (weights from the posture's marker offsets through
     the marker map, as a track would drive it) with render.frames.FaceRenderer; write one
     row of frames as an sRGB PNG."""

@@ -137,7 +137,18 @@ TALK_CASES = [
      "--sheet {d}/afile/s.png: {d}/afile is a file"),
     ("bad scan units", lambda d: {"--units": "parsec"}, "--units 'parsec': unknown unit; valid values are mm"),
     ("bad template units", lambda d: {"--template-units": "furlong"}, "--template-units 'furlong': unknown unit"),
+    ("sheet not an image", lambda d: {"--sheet": d / "s.txt"}, "--sheet {d}/s.txt: the contact sheet is an image"),
+    ("texture size 0", lambda d: {"--texture-size": 0}, "--texture-size 0: give 64 to 16384 texels"),
+    ("mix weight not a number", lambda d: {"--mix": _json(d / "mix.json", {"p": {"jawOpen": "a"}})},
+     "{d}/mix.json: --mix must map each posture to {{expression: weight}} with numeric weights"),
 ]
+
+
+def _json(path, obj):
+    import json
+
+    path.write_text(json.dumps(obj))
+    return path
 
 
 @pytest.mark.parametrize("name, over, match", TALK_CASES, ids=[c[0] for c in TALK_CASES])
