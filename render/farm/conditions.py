@@ -151,9 +151,11 @@ def mix_at_snr(speech: np.ndarray, noise: np.ndarray, snr_db: float, *,
     if speech_level_dbfs is not None:
         if peak > 0.999:
             top = speech_level_dbfs - 20 * math.log10(peak / 0.999)
-            raise AvstimError(f"at speech_level_dbfs = {speech_level_dbfs:g} the mix (SNR {snr_db:g} dB) peaks at "
+            err = AvstimError(f"at speech_level_dbfs = {speech_level_dbfs:g} the mix (SNR {snr_db:g} dB) peaks at "
                               f"{peak:.3f} and would clip; lower speech_level_dbfs to {math.floor(top * 10) / 10:g} "
                               "or below")
+            err.limit_dbfs = top  # the highest level at which this mix fits (peaks scale with the level)
+            raise err
         return mix, 20 * math.log10(pre)
     gain = 1.0
     if peak > 0.999:

@@ -263,6 +263,7 @@ def build(job: Job, *, face=None) -> Plan:
     common = {"format": PLAN_FORMAT, "scene": spec, "face_sha256": face_sha, "fps": job.fps}
     units: dict[str, Unit] = {}
     stims: list[StimPlan] = []
+    clipping: list[tuple[float, str]] = []  # (highest level that fits, stimulus id) of mixes that would clip
     for c in job.conditions:
         u = utts[c.stimulus]
         uid = f"{c.stimulus}_head-{_slug(c.head)}"
@@ -277,7 +278,17 @@ def build(job: Job, *, face=None) -> Plan:
                         poses=poses, motion_source=_motion_desc(job, u, methods))
             unit.inputs_sha256 = sha256_bytes(common, uid, unit.weights, unit.poses)
             units[uid] = unit
-        stims.append(_stimulus_audio(job, c, u, utts, uid))
+        try:
+            stims.append(_stimulus_audio(job, c, u, utts, uid))
+        except AvstimError as exc:
+            if getattr(exc, "limit_dbfs", None) is None:
+                raise
+            clipping.append((exc.limit_dbfs, c.id))
+    if clipping:  # one error with the level that fits every stimulus, not one run per stimulus
+        top, worst = min(clipping)
+        raise AvstimError(f"{job.path}: speech_level_dbfs = {job.speech_level_dbfs:g}: the mixes of {len(clipping)} "
+                          f"stimuli would clip (the worst: {worst}); set speech_level_dbfs to "
+                          f"{math.floor(top * 10) / 10:g} or below, the highest level at which every stimulus fits")
     return Plan(job=job, spec=spec, face_path=face_path, face_sha256=face_sha, white=white, units=units,
                 stimuli=stims)
 
@@ -326,7 +337,9 @@ def _stimulus_audio(job: Job, c, u: _Utterance, utts: dict, uid: str) -> StimPla
         if off and heard_before_offset and not np.any(speech):
             why = (f" (av_offset_ms = {c.av_offset_ms:g} shifts all of its audio out of the "
                    f"{duration:.3f} s excerpt; use a smaller offset or a longer excerpt)")
-        raise AvstimError(f"{job.path}: stimulus {c.id}: {exc}{why}") from None
+        err = AvstimError(f"{job.path}: stimulus {c.id}: {exc}{why}")
+        err.limit_dbfs = getattr(exc, "limit_dbfs", None)
+        raise err from None
     s = StimPlan(id=c.id, condition=c.values(), stimulus=c.stimulus, unit=uid, audio=speech, sample_rate=sr,
                  n_frames=u.n_frames, words=cond.spoken(words), video_words=cond.spoken(u.words), gain_db=gain)
     s.audio_sha256 = sha256_bytes(speech, sr)

@@ -132,3 +132,20 @@ def test_job_speech_level_reaches_every_stimulus_plan(tmp_path, arctic, farm):
     assert x is not None
     gains = {s.gain_db for s in plan.stimuli if s.condition["av_offset_ms"] == 0}
     assert len(gains) == 1  # one speech gain for every SNR condition of the utterance
+
+
+def test_a_clipping_speech_level_names_the_level_that_fits_the_whole_job(tmp_path, arctic, farm):
+    import re
+
+    from render.errors import AvstimError
+    from render.farm import plan as planmod
+    from render.farm.spec import load_job
+
+    job = farm.make_job(tmp_path, arctic)
+    job.write_text(job.read_text().replace("spp = 1\n", "spp = 1\nspeech_level_dbfs = -1\n"))
+    with pytest.raises(AvstimError, match=r"speech_level_dbfs = -1: the mixes of \d+ stimuli would clip") as ei:
+        planmod.build(load_job(job))
+    level = float(re.search(r"set speech_level_dbfs to (-?[\d.]+) or below", str(ei.value)).group(1))
+    job.write_text(job.read_text().replace("speech_level_dbfs = -1\n", f"speech_level_dbfs = {level}\n"))
+    plan = planmod.build(load_job(job))  # that level fits every stimulus at once
+    assert max(np.max(np.abs(s.audio)) for s in plan.stimuli) <= 0.999
