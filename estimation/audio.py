@@ -60,6 +60,10 @@ def load_audio(path: str | os.PathLike, *, target_rate: float | None = None) -> 
                           "convert it to WAV or FLAC (e.g. with ffmpeg)") from None
     if data.shape[0] == 0:
         raise AvstimError(f"{path}: audio file holds no samples; pass a non-empty recording")
+    bad = ~np.isfinite(data).all(axis=1)
+    if bad.any():
+        raise AvstimError(f"{path}: the audio holds {int(bad.sum())} NaN/inf samples (first at "
+                          f"{int(np.flatnonzero(bad)[0]) / rate:.3f} s); repair or re-export the recording")
     if data.shape[1] > 1:
         log.warning("%s: %d audio channels mixed to mono (their mean); avstim reads and writes mono speech",
                     path, data.shape[1])

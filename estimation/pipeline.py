@@ -60,7 +60,10 @@ def estimate_track(audio: np.ndarray, sample_rate: float, *, fps: float = 25.0, 
     if not (np.isfinite(fps) and fps > 0):
         raise AvstimError(f"estimate_track: fps={fps!r}; pass a positive frame rate")
     if not np.all(np.isfinite(audio)):
-        raise AvstimError("estimate_track: audio holds NaN/inf samples; clean the signal first")
+        n_bad = int(np.count_nonzero(~np.isfinite(audio)))
+        raise AvstimError(f"{source or 'estimate_track'}: the audio holds {n_bad} NaN/inf samples (first at "
+                          f"{int(np.flatnonzero(~np.isfinite(audio))[0]) / sample_rate:.3f} s); repair or re-export "
+                          "the recording")
     face = load_face_model(face_method, models_dir=models_dir)
     head = load_head_model(head_method, models_dir=models_dir)
     pca = load_pca(models_dir=models_dir)

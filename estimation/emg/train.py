@@ -201,10 +201,14 @@ def evaluate_emg(data_dir, *, models_dir=None, methods=EMG_METHODS, plots_dir=No
         if test and (d == base / "split" or len(test) == len(ids)):
             chosen = (d, s, test, trained)
             break
+    if chosen is None and not any(emg_pca_path(d).is_file() for d in (base, base / "split")):
+        raise AvstimError(f"{base}: holds no EMG models ({emg_pca_path(base).name} missing there and in "
+                          f"{base / 'split'}); pass --models a folder written by 'avstim estimate train-emg' or "
+                          "leave it out for the shipped models")
     if chosen is None:
         raise AvstimError(f"{data_dir}: every utterance was used to train the EMG models in {base} (and "
                           f"{base / 'split'} is missing or covers them too); pass a folder with other utterances "
-                          "or retrain the split set with train_all_emg")
+                          "or retrain the split set with 'avstim estimate train-emg'")
     d, models, test, trained = chosen
     pp = preprocess_settings(models["pca"].meta.get("preprocess"))
     _check_compatible(models, data_dir, test[0], pp)

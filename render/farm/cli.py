@@ -20,8 +20,11 @@ def _progress_printer(quiet: bool):
 
 
 def cmd_run(args) -> int:
+    from render.errors import AvstimError
     from render.farm.runner import run_job
 
+    if args.workers is not None and args.workers < 1:
+        raise AvstimError(f"--workers {args.workers}: give 1 or more worker processes (or leave it out)")
     slurm_options = {"queue": args.slurm_queue, "account": args.slurm_account, "memory": args.slurm_memory,
                      "walltime": args.slurm_walltime}
     summary = run_job(args.job, scheduler=args.scheduler, workers=args.workers, slurm=args.slurm,

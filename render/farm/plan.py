@@ -110,10 +110,14 @@ def _excerpt(st: Stimulus, fps: float) -> tuple[np.ndarray, int]:
     if a >= len(audio):
         raise AvstimError(f"{st.audio}: start_s = {st.start_s} is past the end of the audio "
                           f"({len(audio) / sr:.3f} s); lower start_s in [[stimulus]] '{st.id}'")
+    if b > len(audio) + 1:
+        log.warning("%s: end_s = %g is past the end of the audio (%.3f s); [[stimulus]] '%s' ends there",
+                    st.audio, st.end_s, len(audio) / sr, st.id)
     audio = audio[a:min(b, len(audio))]
     if int(round(fps * len(audio) / sr)) < 1:
         raise AvstimError(f"{st.audio}: the excerpt of [[stimulus]] '{st.id}' is shorter than one frame; "
-                          "widen start_s/end_s")
+                          + ("widen start_s/end_s" if st.end_s is not None or st.start_s > 0 else
+                             "use a longer recording"))
     return audio, sr
 
 

@@ -122,6 +122,11 @@ def test_cli_bad_input_exit_2(emg_dir, tmp_path, capsys):
     assert emg_main(["run-emg", "--emg", str(tmp_path / "six.npz"), "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "has 6 EMG channels" in err and "the model needs 8" in err and not out.exists()
+    (tmp_path / "empty").mkdir()
+    assert emg_main(["evaluate-emg", "--data", str(emg_dir), "--json", str(tmp_path / "e.json"),
+                     "--models", str(tmp_path / "empty")]) == 2
+    err = capsys.readouterr().err
+    assert "empty: holds no EMG models" in err and "avstim estimate train-emg" in err
 
 
 def test_evaluate_picks_the_set_not_trained_on_the_folder(emg_dir, tmp_path):

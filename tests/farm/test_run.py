@@ -322,3 +322,12 @@ def test_silent_stimulus_error_names_the_stimulus_and_the_offset(tmp_path, arcti
     with pytest.raises(AvstimError, match=r"job.toml: stimulus arctic_off-1000: cannot set an SNR on a silent "
                        r"stimulus.*av_offset_ms = 1000 shifts all of its audio out of the 0.400 s excerpt"):
         planmod.build(load_job(job))
+
+
+def test_workers_below_one_is_an_error(tmp_path, arctic, farm, capsys):
+    from render.cli import main
+
+    job = farm.make_job(tmp_path, arctic)
+    assert main(["farm", "run", str(job), "--workers", "0", "--quiet"]) == 2
+    assert "--workers 0: give 1 or more worker processes" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

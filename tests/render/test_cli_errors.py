@@ -16,6 +16,15 @@ def _track(tmp_path, speech_wav, *, n_frames=None, nan=False, name="t.npz"):
     return save_track(tr, tmp_path / name, nan_at=(3, 1) if nan else None)
 
 
+def _nan_wav(tmp_path, wav):
+    import soundfile as sf
+
+    x, sr = sf.read(wav)
+    x[100] = np.nan
+    sf.write(tmp_path / "nan.wav", x, sr, subtype="FLOAT")
+    return tmp_path / "nan.wav"
+
+
 def _run(capsys, argv):
     rc = main(argv)
     err = capsys.readouterr().err.strip().splitlines()
@@ -30,6 +39,7 @@ CASES = [
     ("short track", lambda tp, wav: ["--audio", str(wav), "--track", str(_track(tp, wav, n_frames=10))],
      r"t\.npz.*10 frames"),
     ("zero spp", lambda tp, wav: ["--audio", str(wav), "--spp", "0"], r"spp"),
+    ("NaN audio", lambda tp, wav: ["--audio", str(_nan_wav(tp, wav))], r"nan\.wav: the audio holds 1 NaN/inf samples"),
     ("unknown scene", lambda tp, wav: ["--audio", str(wav), "--scene", "disco"], r"disco.*perception"),
 ]
 
