@@ -45,6 +45,10 @@ def cmd_check(args) -> int:
     from render.farm.spec import load_job
 
     job = load_job(args.job)
+    if not args.quick:
+        from render.farm import plan as planmod
+
+        planmod.build(job)  # what 'farm run' does before rendering: reads every input, mixes the audio
     units = {(c.stimulus, c.head) for c in job.conditions}
     print(f"{job.path}: OK: {len(job.stimuli)} utterances, {len(job.conditions)} stimuli "
           f"({' x '.join(f'{k} {len(v)}' for k, v in job.axes.items()) or 'no condition axes'}), "
@@ -73,6 +77,10 @@ def register(subparsers):
     r.set_defaults(func=cmd_run)
     c = sub.add_parser("check", help="validate a job file and list its stimuli")
     c.add_argument("job", help="job .toml")
+    c.add_argument("--quick", action="store_true",
+                   help="check the job file and that its paths exist only; by default the job is also planned "
+                        "as 'farm run' does first (every audio/EMG/track/face/noise file read, motion estimated, "
+                        "audio mixed), so content errors show here")
     c.set_defaults(func=cmd_check)
     return f
 

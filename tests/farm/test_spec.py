@@ -177,3 +177,17 @@ def test_key_lines_handles_multiline_values_and_array_tables():
     assert lines[("stimulus", 0, "id")] == 10 and lines[("stimulus", 1)] == 11
     assert lines[("stimulus", 1, "id")] == 12 and lines[("stimulus", 1, "x", "y")] == 16
     assert ("stimulus", 1, "no") not in lines
+
+
+def test_farm_check_plans_the_job_so_content_errors_show_there(tmp_path, arctic, farm, capsys):
+    from render.cli import main
+
+    job = farm.make_job(tmp_path, arctic)
+    job.write_text(job.read_text().replace('audio = "speech.wav"', 'audio = "speech.wav"\nmotion = "emg"\n'
+                                                                   'emg = "speech.wav"'))
+    assert main(["farm", "check", "--quick", str(job)]) == 0  # the file exists: the quick check passes
+    capsys.readouterr()
+    assert main(["farm", "check", str(job)]) == 2  # but it holds no EMG, which 'farm run' would hit first
+    err = capsys.readouterr().err
+    assert "speech.wav" in err and "EMG" in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "out").exists()
