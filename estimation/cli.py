@@ -19,10 +19,11 @@ import json
 import logging
 from pathlib import Path
 
+from render.atomic import check_output_file as output_file
 from render.atomic import write_text as _atomic_write_text
 from render.errors import AvstimError
 
-from .cliargs import output_file, positive_fps
+from .cliargs import positive_fps
 
 log = logging.getLogger(__name__)
 

@@ -86,3 +86,24 @@ def sha256_file(path: str | os.PathLike) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def check_output_file(value, option: str, *, example: str = "out.npz") -> Path:
+    """``value`` as the path of an output *file*, checked before any (long) work: not an
+    existing folder, and its nearest existing parent a writable folder (missing folders are
+    created on writing).  Raises :class:`render.errors.AvstimError` naming ``option``."""
+    from render.errors import AvstimError
+
+    p = Path(value)
+    if p.is_dir():
+        raise AvstimError(f"{option} {value}: is an existing folder; pass a file path such as {p / example}")
+    for parent in p.absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise AvstimError(f"{option} {value}: {parent} is a file, not a folder, so nothing can be written "
+                                  "under it; pass an output path in a folder (or move that file)")
+            if not os.access(parent, os.W_OK | os.X_OK):
+                raise AvstimError(f"{option} {value}: folder {parent} is not writable; pass an output path in a "
+                                  "folder you can write to")
+            break
+    return p

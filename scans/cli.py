@@ -15,7 +15,7 @@ from pathlib import Path
 
 
 def _out(value, option: str, example: str):
-    from estimation.cliargs import output_file
+    from render.atomic import check_output_file as output_file
 
     return output_file(value, option, example=example)
 

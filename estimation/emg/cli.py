@@ -17,10 +17,11 @@ import json
 import logging
 from pathlib import Path
 
+from render.atomic import check_output_file as output_file
 from render.atomic import write_text as _atomic_write_text
 from render.errors import AvstimError
 
-from ..cliargs import output_file, positive_fps
+from ..cliargs import positive_fps
 from .methods import DEFAULT_EMG_METHOD, EMG_METHODS
 from .pipeline import track_from_emg  # noqa: F401  (public: used by 'estimate run --emg')
 from .train import train_all_emg  # noqa: F401  (public: used by 'estimate train')

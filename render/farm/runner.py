@@ -27,6 +27,7 @@ import uuid
 import warnings
 from pathlib import Path
 
+from render.atomic import check_output_file
 from render.errors import AvstimError
 from render.farm import plan as planmod
 from render.farm.manifest import Manifest
@@ -148,22 +149,6 @@ def check_scheduler_address(address: str) -> None:
         raise AvstimError(f"--scheduler {address!r}: not a scheduler address ({exc}); {fix}") from None
 
 
-def check_output_file(path, what: str = "--json") -> Path:
-    """A file the run will write at the end (the summary): its folder must be a folder that
-    exists or can be made, and the file must not be a folder — checked before rendering."""
-    p = Path(path).expanduser().absolute()
-    if p.is_dir():
-        raise AvstimError(f"{what} {path}: is a folder; give a file name, e.g. {p / 'summary.json'}")
-    d = p.parent
-    while not d.exists() and d != d.parent:
-        d = d.parent
-    if not d.is_dir():
-        raise AvstimError(f"{what} {path}: {d} is a file, not a folder; choose a path in a folder")
-    if not os.access(d, os.W_OK | os.X_OK):
-        raise AvstimError(f"{what} {path}: cannot write in {d}; choose a folder you can write to")
-    return p
-
-
 def check_resources(job, client=None, desc: str = "") -> None:
     """``[job] resources`` need workers that declare them, else every task waits forever.
     The workers the farm starts (local cluster, SLURM) declare none; for an existing
@@ -235,7 +220,7 @@ def run_job(job_path, *, scheduler: str | None = None, workers: int | None = Non
     if chunk_frames is not None and chunk_frames < 1:
         raise AvstimError(f"--chunk-frames {chunk_frames}: must be a positive integer")
     if summary_path is not None:
-        check_output_file(summary_path)
+        check_output_file(summary_path, "--json", example="summary.json")
     if client is None and not scheduler:
         check_resources(job, None, "SLURM cluster this run starts" if slurm else "local cluster this run starts")
     chunk = chunk_frames or job.chunk_frames

@@ -285,7 +285,7 @@ def test_bad_scheduler_address_is_a_clear_error(tmp_path, arctic, capsys, farm, 
 
 @pytest.mark.parametrize("where,match", [
     ("afile/s.json", r"--json .*afile/s.json: .*afile is a file, not a folder"),
-    (".", r"--json .*: is a folder; give a file name"),
+    (".", r"--json .*: is an existing folder; pass a file path such as .*summary.json"),
 ])
 def test_unwritable_json_summary_fails_before_rendering(tmp_path, arctic, capsys, farm, where, match):
     from render.cli import main
