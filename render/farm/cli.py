@@ -31,7 +31,8 @@ def cmd_run(args) -> int:
                       slurm_options=slurm_options, chunk_frames=args.chunk_frames, progress=not args.quiet,
                       on_event=_progress_printer(args.quiet), summary_path=args.json)
     fps = summary["rendered_frames"] / summary["seconds"] if summary["seconds"] > 0 else 0.0
-    print(f"avstim farm: {summary['stimuli']} stimuli; frames rendered {summary['rendered_frames']}, "
+    print(f"avstim farm: {summary['stimuli']} stimuli ({summary['muxed_stimuli']} muxed now, the others kept); "
+          f"frames rendered {summary['rendered_frames']}, "
           f"skipped {summary['skipped_frames']} (verified); retried {summary['retried']}; failed {summary['failed']}; "
           f"{summary['seconds']:.1f} s ({fps:.2f} frames/s)")
     if summary["failed"]:

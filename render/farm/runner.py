@@ -35,7 +35,7 @@ from render.farm.spec import load_job
 
 log = logging.getLogger(__name__)
 
-SUMMARY_KEYS = ("stimuli", "rendered_frames", "skipped_frames", "retried", "failed", "seconds")
+SUMMARY_KEYS = ("stimuli", "muxed_stimuli", "rendered_frames", "skipped_frames", "retried", "failed", "seconds")
 
 
 def _atomic_write(path: Path, text: str) -> None:
@@ -427,7 +427,8 @@ def _execute(job, plan, manifest, client, desc, chunk, progress, on_event, t0) -
     failed = len(failed_stims)
     if failed == 0:
         write_stimulus_list(job, plan, done_stims)
-    summary = {"stimuli": len(done_stims), "rendered_frames": rendered, "skipped_frames": skipped,
+    summary = {"stimuli": len(done_stims), "muxed_stimuli": len(mux_timings),
+               "rendered_frames": rendered, "skipped_frames": skipped,
                "retried": retried, "failed": failed, "seconds": round(time.perf_counter() - t0, 3),
                "renderer_loads": loads, "cluster": desc, "dashboard": dashboard(client),
                "failed_stimuli": sorted(failed_stims), "chunks": timings, "muxes": mux_timings,

@@ -26,7 +26,7 @@ def test_2x2x2_job_makes_8_verified_stimuli_and_a_matching_list(reference):
 
     job, summary, hashes = reference
     out = job.parent / "out"
-    assert summary["stimuli"] == 8 and summary["failed"] == 0
+    assert summary["stimuli"] == 8 and summary["muxed_stimuli"] == 8 and summary["failed"] == 0
     assert summary["rendered_frames"] == N_UNITS * N_FRAMES and summary["skipped_frames"] == 0
     rows = list(csv.DictReader(open(out / "stimuli.csv")))
     assert len(rows) == 8
@@ -55,7 +55,7 @@ def test_rerun_skips_everything(reference, tmp_path, cluster_client, farm):
     events = []
     s = run_job(job2, client=cluster_client, on_event=lambda k, i: events.append(k))
     assert s["rendered_frames"] == 0 and s["skipped_frames"] == N_UNITS * N_FRAMES
-    assert "stimulus" not in events  # nothing muxed again
+    assert "stimulus" not in events and s["muxed_stimuli"] == 0  # nothing muxed again
     farm.assert_same(farm.output_hashes(job2.parent / "out"), hashes)
     assert all(hashlib.sha256(p.read_bytes()).digest() == hashlib.sha256((job.parent / "out" / p.relative_to(
         job2.parent / "out")).read_bytes()).digest() for p in (job2.parent / "out" / "stimuli").iterdir())
