@@ -83,6 +83,11 @@ def cmd_run(args) -> int:
         raise AvstimError(f"--out {out}: track files are .npz; pass a path ending in .npz")
     output_file(out, "--out", example="track.npz")
     fps = positive_fps(args.fps, "--fps")
+    wrong = (["--face-method", "--head-method"] if args.emg else ["--emg-method"])
+    wrong = [o for o in wrong if getattr(args, o[2:].replace("-", "_")) is not None]
+    if wrong:
+        raise AvstimError(f"--out {out}: {', '.join(wrong)} do(es) not apply to a track from "
+                          + ("EMG (use --emg-method)" if args.emg else "audio (use --face-method / --head-method)"))
     if args.emg:
         from .emg.pipeline import track_from_emg
 

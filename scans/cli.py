@@ -24,6 +24,15 @@ def cmd_build(args) -> int:
     from scans.basis import check_variance
 
     check_variance(args.variance, "--variance")
+    if not args.registered:
+        given = [opt for opt, v, default in (("--variance", args.variance, 0.99), ("--markers", args.markers, "speaker"),
+                                             ("--marker-field", args.marker_field, "loo"),
+                                             ("--marker-noise", args.marker_noise, 0.5)) if v != default]
+        if given:
+            from render.errors import AvstimError
+
+            raise AvstimError(f"scans build: {', '.join(given)} apply only with --registered R.npz (a face from "
+                              "your registered postures); without it the MakeHuman demo face is built as it is")
     if args.out:
         _out(args.out, "--out", "face.npz")
     if args.registered:

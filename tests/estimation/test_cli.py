@@ -155,3 +155,15 @@ def test_evaluate_folder_without_manifest(make_recording, tmp_path):
 
     res = json.loads((tmp_path / "out" / "ev.json").read_text())
     assert res["n_utterances"] == 2 and "all 2 utterances" in res["split"]
+
+
+@pytest.mark.parametrize("source, extra, match", [
+    ("--audio", ["--emg-method", "ar2"], r"--emg-method do\(es\) not apply to a track from audio"),
+    ("--emg", ["--face-method", "linear"], r"--face-method do\(es\) not apply to a track from EMG"),
+])
+def test_run_refuses_the_other_sources_method(tmp_path, source, extra, match):
+    src = _wav(tmp_path / "a.wav")
+    a = _parser().parse_args(["estimate", "run", source, str(src), *extra, "--out", str(tmp_path / "t.npz")])
+    with pytest.raises(AvstimError, match=match):
+        a.func(a)
+    assert not (tmp_path / "t.npz").exists()

@@ -121,6 +121,8 @@ BUILD_CASES = [
     (["--registered", "r.npz", "--out", "afile/f.npz"], "afile is a file, not a folder"),
     (["--registered", "r.npz", "--out", "."], "--out .: is an existing folder"),
     (["--out", "afile/f.npz"], "afile is a file, not a folder"),
+    (["--markers", "landmarks", "--marker-noise", "-1"], "--markers, --marker-noise apply only with --registered"),
+    (["--marker-field", "off"], "scans build: --marker-field apply only with --registered"),
 ]
 
 
