@@ -19,7 +19,7 @@ import json
 import logging
 from pathlib import Path
 
-from render.atomic import check_output_file as output_file
+from render.atomic import check_output_file
 from render.atomic import write_text as _atomic_write_text
 from render.errors import AvstimError
 
@@ -38,7 +38,11 @@ def _data_dir(p: str) -> Path:
 def cmd_train(args) -> int:
     from .train import train_all
 
-    out = train_all(_data_dir(args.data), Path(args.out), holdout=args.holdout)
+    out_dir = Path(args.out)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise AvstimError(f"--out {out_dir}: exists and is not a folder; pass the models folder (created if missing)")
+    check_output_file(out_dir / "models.npz", "--out")  # its parent chain must be writable, checked before training
+    out = train_all(_data_dir(args.data), out_dir, holdout=args.holdout)
     emg_dir = Path(args.emg_data) if args.emg_data else Path(args.data).parent / "grid_s1_emg"
     if args.emg_data or emg_dir.is_dir():
         from .emg.train import train_all_emg
@@ -54,7 +58,7 @@ def cmd_evaluate(args) -> int:
     from .train import evaluate
 
     data = _data_dir(args.data)
-    json_out = output_file(args.json, "--json", example="ev.json")  # before the (long) evaluation
+    json_out = check_output_file(args.json, "--json", example="ev.json")  # before the (long) evaluation
     if args.plots:
         from .plots import require_matplotlib
 
@@ -81,7 +85,7 @@ def cmd_run(args) -> int:
     out = Path(args.out)
     if out.suffix != ".npz":
         raise AvstimError(f"--out {out}: track files are .npz; pass a path ending in .npz")
-    output_file(out, "--out", example="track.npz")
+    check_output_file(out, "--out", example="track.npz")
     fps = positive_fps(args.fps, "--fps")
     wrong = (["--face-method", "--head-method"] if args.emg else ["--emg-method"])
     wrong = [o for o in wrong if getattr(args, o[2:].replace("-", "_")) is not None]

@@ -167,3 +167,13 @@ def test_run_refuses_the_other_sources_method(tmp_path, source, extra, match):
     with pytest.raises(AvstimError, match=match):
         a.func(a)
     assert not (tmp_path / "t.npz").exists()
+
+
+def test_train_checks_its_output_folder_before_training(tmp_path, capsys):
+    from render.cli import main
+
+    (tmp_path / "afile").write_text("")
+    for out, match in ((tmp_path / "afile", "exists and is not a folder"),
+                       (tmp_path / "afile" / "sub", "afile is a file, not a folder")):
+        assert main(["estimate", "train", "--data", str(tmp_path / "no-data"), "--out", str(out)]) == 2
+        assert match in capsys.readouterr().err
