@@ -87,6 +87,11 @@ def cmd_render(args) -> int:
 def cmd_calibration(args) -> int:
     from render import calibration
 
+    from render.atomic import check_output_file
+
+    for opt, path, example in (("--json", args.json, "calibration.json"), ("--image", args.image, "chart.png")):
+        if path:
+            check_output_file(path, opt, example=example)
     variant = args.variant or "spectral"
     spp = 64 if args.spp is None else args.spp
     rep = calibration.run(variant, illuminant=args.illuminant, spp=spp, image=args.image)

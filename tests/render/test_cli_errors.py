@@ -137,3 +137,12 @@ def test_options_of_the_other_render_target_are_refused(capsys, argv, match):
 
     rc, err = _run(capsys, argv)
     assert rc == 2 and len(err) == 1 and re.search(match, err[0]), err
+
+
+def test_calibration_outputs_are_checked_before_rendering(tmp_path, capsys):
+    (tmp_path / "afile").write_text("")
+    rc, err = _run(capsys, ["render", "calibration", "--json", str(tmp_path / "afile" / "c.json")])
+    assert rc == 2 and len(err) == 1 and "afile is a file, not a folder" in err[0], err
+    rc, err = _run(capsys, ["render", "calibration", "--json", str(tmp_path / "c.json"), "--image", str(tmp_path)])
+    assert rc == 2 and "--image" in err[0] and "is an existing folder" in err[0], err
+    assert not (tmp_path / "c.json").exists()
