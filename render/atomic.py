@@ -98,6 +98,9 @@ def check_output_file(value, option: str, *, example: str = "out.npz") -> Path:
     if p.is_dir():
         raise AvstimError(f"{option} {value}: is an existing folder; pass a file path such as {p / example}")
     for parent in p.absolute().parents:
+        if parent.is_symlink() and not parent.exists():
+            raise AvstimError(f"{option} {value}: {parent} is a symbolic link to a missing place "
+                              f"({os.readlink(parent)}); create its target or pass another output path")
         if parent.exists():
             if not parent.is_dir():
                 raise AvstimError(f"{option} {value}: {parent} is a file, not a folder, so nothing can be written "

@@ -44,12 +44,14 @@ def cmd_demo(args) -> int:
 
 
 # ---------------------------------------------------------------------------- render
-_STIMULUS_ONLY = ("audio", "track", "face", "size", "stem", "out")
-_CALIBRATION_ONLY = ("json", "variant", "image")
+_STIMULUS_ONLY = ("audio", "track", "face", "size", "stem", "out", "no_exr", "preset", "display", "bits", "skin",
+                  "fps", "scene")
+_CALIBRATION_ONLY = ("json", "variant", "image", "illuminant")
 
 
 def _misplaced(args, names) -> list[str]:
-    return ["--" + n for n in names if getattr(args, n, None) not in (None, False)]
+    """The options among ``names`` given a value other than their default."""
+    return ["--" + n.replace("_", "-") for n in names if getattr(args, n, None) != args.parser.get_default(n)]
 
 
 def cmd_render(args) -> int:
@@ -131,6 +133,10 @@ def _verify_expectations(path: Path, sidecar_path: Path | None, audio: str | Non
             raise AvstimError(f"{sidecar_path}: not a stimulus sidecar ({exc.__class__.__name__}: {exc}); {fix}") from None
         if sc.get("video") not in (None, path.name):
             problems.append(f"the sidecar {sidecar_path.name} describes {sc['video']}, not {path.name}")
+        elif sc.get("outputs") and path.name not in sc["outputs"]:
+            listed = ", ".join(k for k in sc["outputs"] if "/" not in k) or "none"
+            problems.append(f"the sidecar {sidecar_path.name} does not list {path.name} among the outputs it "
+                            f"describes ({listed}): a stale file from another render")
         elif path.name in sc.get("outputs", {}):
             from render.atomic import sha256_file
 
@@ -272,7 +278,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--illuminant", default="D65", help="calibration: D65 | D50 | A | E")
     r.add_argument("--image", help="calibration: also write the rendered chart as an sRGB PNG")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
-    r.set_defaults(func=cmd_render)
+    r.set_defaults(func=cmd_render, parser=r)
 
     v = sub.add_parser("verify", help="check a stimulus's streams, frame count, sync and colour tags")
     v.add_argument("video", help="stimulus video file")
@@ -315,7 +321,8 @@ def main(argv=None) -> int:
     handlers = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGINT):
-            handlers[sig] = signal.signal(sig, _on_signal)
+            if signal.getsignal(sig) is not signal.SIG_IGN:  # a parent's 'ignore' (nohup, trap '' TERM) stays
+                handlers[sig] = signal.signal(sig, _on_signal)
     _SIGNAL["received"] = None
     try:
         return int(args.func(args) or 0)
@@ -333,9 +340,11 @@ def main(argv=None) -> int:
             import traceback
 
             traceback.print_exc()
-        where = exc.filename if exc.filename is not None else ""
-        print(f"avstim: error: {where}{': ' if where else ''}{exc.strerror or exc}; check the path (a file where a "
-              "folder is needed, a missing folder, or no permission)", file=sys.stderr)
+        if exc.filename is None:
+            print(f"avstim: error: {exc.__class__.__name__}: {exc}", file=sys.stderr)
+        else:
+            print(f"avstim: error: {exc.filename}: {exc.strerror or exc}; check the path (a file where a folder is "
+                  "needed, a missing folder, or no permission)", file=sys.stderr)
         return AvstimError.exit_code
     finally:
         for sig, h in handlers.items():

@@ -137,9 +137,9 @@ def cmd_talk(args) -> int:
     _out(args.out, "--out", "face.npz")
     if args.sheet:
         _out(args.sheet, "--sheet", "sheet.png")
-        if Path(args.sheet).suffix.lower() not in (".png", ".jpg", ".jpeg", ".exr"):
-            raise AvstimError(f"--sheet {args.sheet}: the contact sheet is an image; end the name in .png, .jpg or "
-                              ".exr")
+        if Path(args.sheet).suffix.lower() not in (".png", ".jpg", ".jpeg"):
+            raise AvstimError(f"--sheet {args.sheet}: the contact sheet is an 8-bit image; end the name in .png or "
+                              ".jpg")
     if not (64 <= args.texture_size <= 16384):
         raise AvstimError(f"--texture-size {args.texture_size}: give 64 to 16384 texels (default 2048)")
     if args.texture and not Path(args.texture).is_file():

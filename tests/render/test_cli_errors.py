@@ -131,6 +131,9 @@ def test_demo_bad_audio(tmp_path, capsys):
     (["render", "--audio", "a.wav", "--out", "o", "--json", "r.json"], r"--json apply only to 'avstim render calibration'"),
     (["render", "--audio", "a.wav", "--out", "o", "--image", "c.png", "--variant", "rgb"],
      r"--variant, --image apply only to"),
+    (["render", "calibration", "--no-exr", "--preset", "archive", "--skin", "subsurface"],
+     r"--no-exr, --preset, --skin do\(es\) not apply"),
+    (["render", "--audio", "a.wav", "--out", "o", "--illuminant", "A"], r"--illuminant apply only to"),
 ])
 def test_options_of_the_other_render_target_are_refused(capsys, argv, match):
     import re

@@ -88,6 +88,13 @@ def test_verify_checks_the_sidecar_against_the_video(tmp_path, capsys, speech_wa
     (out / "b" / "a.json").write_text(json.dumps(side))
     assert main(["verify", str(out / "b" / "a.mp4")]) == 1
     assert "describes other.mp4, not a.mp4" in capsys.readouterr().err
+    # a sidecar whose outputs do not list this file (a farm sidecar, say, after a re-run with another preset)
+    side = json.loads((out / "a.json").read_text())
+    side.pop("video")
+    side["outputs"] = {"a.mkv": "0" * 64}
+    (out / "a.json").write_text(json.dumps(side))
+    assert main(["verify", str(out / "a.mp4")]) == 1
+    assert "does not list a.mp4 among the outputs it describes (a.mkv): a stale file" in capsys.readouterr().err
     # no sidecar, no audio: passes on what it can check and says what it did not
     (out / "b" / "a.json").unlink()
     assert main(["verify", str(out / "b" / "a.mp4")]) == 0
@@ -158,3 +165,26 @@ def test_sigterm_mid_render_leaves_no_temp_files(tmp_path, speech_wav, track_fil
     assert proc.returncode == 128 + signal.SIGTERM, err
     assert "interrupted (SIGTERM)" in err and "Traceback" not in err
     assert sorted(p.name for p in out.iterdir()) == []
+
+
+def test_a_signal_the_parent_ignores_stays_ignored(tmp_path, speech_wav, track_file):
+    """nohup / trap '' TERM / a shell's background job: avstim must not turn an ignored
+    SIGTERM or SIGINT back into an interruption."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "o"
+    proc = subprocess.Popen([sys.executable, "-m", "render.cli", "render", "--audio", str(speech_wav), "--track",
+                             str(track_file), "--size", "64x48", "--spp", "16", "--out", str(out), "--quiet",
+                             "--no-exr"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGTERM, signal.SIG_IGN))
+    t0 = time.time()
+    while time.time() - t0 < 120 and not (out.is_dir() and any(p.name.startswith(".tmp-") for p in out.iterdir())):
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    assert (out / "speech.mp4").is_file() and "interrupted" not in err
