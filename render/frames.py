@@ -120,7 +120,7 @@ class FaceRenderer:
         if opts:
             raise AvstimError(f"material options {sorted(opts)} are not known; valid: skin")
         self.face = face
-        self.spec = scene
+        self.spec = dict(scene)  # what is rendered (spp as the sampler renders it); the caller's dict stays
         uv, textures = face_textures(face, base_dir)
         corner_uv = getattr(face, "face_uv", None)
         # material dicts first: a missing texture fails before anything is loaded
@@ -181,12 +181,12 @@ class FaceRenderer:
         self.params = mi.traverse(self.scene)
         self._keys = [f"{name}.vertex_positions" for name, _, _ in self._parts]
         # the sampler rounds some counts up to its grid (multijitter a x b, stratified a^2,
-        # ldsampler 2^k): record what is rendered, in the spec the sidecar and hashes use
+        # ldsampler 2^k): self.spec records what is rendered (for sidecars and hashes)
         self.spp = int(self.scene.sensors()[0].sampler().sample_count())
         if self.spp != int(scene["spp"]):
             log.warning("spp %d: the %s sampler renders %d samples per pixel (its sample grid); recording %d",
                         int(scene["spp"]), scene["sampler"], self.spp, self.spp)
-            scene["spp"] = self.spp
+            self.spec["spp"] = self.spp
 
     def posed_vertices(self, weights: np.ndarray, pose: np.ndarray | None = None) -> np.ndarray:
         """(N, 3) world vertices for weights (K,) or (n_weights,) (:meth:`FaceModel.deform`) and a head pose (6,)."""

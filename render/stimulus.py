@@ -140,6 +140,7 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
     base_dir = Path(face).parent if isinstance(face, (str, os.PathLike)) else None
     # builds the scene: validates materials/textures before anything is written
     renderer = FaceRenderer(face_model, spec, materials=materials_opts, base_dir=base_dir)
+    spec = renderer.spec  # as rendered (the sampler may round spp up)
 
     # outputs (temp names until complete)
     try:

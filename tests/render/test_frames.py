@@ -126,3 +126,10 @@ def test_exr_header(tmp_path):
     assert np.allclose(h["chromaticities"], REC709_CHROMATICITIES)
     assert np.array_equal(f.channels()["RGB"].pixels, img)
     assert not list(tmp_path.glob(".tmp-*"))
+
+
+def test_rounded_spp_is_recorded_in_the_renderers_spec_not_the_callers(face):
+    spec = presets.get("perception", width=16, height=12, spp=5)
+    r = FaceRenderer(face, spec)
+    assert r.spp == 6 and r.spec["spp"] == 6  # multijitter renders a 2 x 3 grid
+    assert spec["spp"] == 5  # a spec the caller reuses (e.g. for a cache key) is not changed under it
