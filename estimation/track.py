@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from render.atomic import load_npz, save_npz
+from render.atomic import check_format, load_npz, save_npz
 from render.errors import AvstimError
 
 TRACK_FORMAT = "avstim-track/1"
@@ -133,12 +133,7 @@ class FaceTrack:
         is read as it); any other value, another version or a foreign file, is refused."""
         path = Path(path)
         data = load_npz(path, what=".npz track file", fix="make one with 'avstim estimate run'")
-        fmt = str(data["format"]) if "format" in data else TRACK_FORMAT  # no field: written before it existed
-        if fmt != TRACK_FORMAT:
-            raise AvstimError(f"{path}: field 'format' is {fmt!r}; this avstim reads {TRACK_FORMAT!r} — "
-                              + ("the file was written by another avstim version: upgrade avstim or remake the "
-                                 "track with 'avstim estimate run'" if fmt.startswith("avstim-track/") else
-                                 "it is not an avstim face track; make one with 'avstim estimate run'"))
+        check_format(path, data, TRACK_FORMAT, kind="face track", make="remake the track with 'avstim estimate run'")
         required = ("fps", "face_pcs", "head_pose", "pca_mean", "pca_basis", "marker_names")
         for key in required:
             if key not in data:

@@ -77,6 +77,21 @@ def load_npz(path: str | os.PathLike, *, what: str, fix: str) -> dict:
         raise AvstimError(f"{path}: not a readable {what} ({exc.__class__.__name__}); {fix}") from None
 
 
+def check_format(path, data: dict, expected: str, *, kind: str, make: str) -> None:
+    """``data['format']`` (an avstim file's format tag, e.g. ``avstim-face/1``) must be
+    ``expected``; a file without the field predates it and is accepted.  Another version of
+    the same format, or a foreign tag, raises :class:`AvstimError` naming ``kind`` (e.g.
+    "face model") and the command that ``make``s one."""
+    from render.errors import AvstimError
+
+    fmt = str(data["format"]) if "format" in data else expected
+    if fmt != expected:
+        family = expected.rsplit("/", 1)[0] + "/"
+        raise AvstimError(f"{path}: field 'format' is {fmt!r}; this avstim reads {expected!r} — "
+                          + (f"the file was written by another avstim version: upgrade avstim or {make}"
+                             if fmt.startswith(family) else f"it is not an avstim {kind}; {make}"))
+
+
 def sha256_file(path: str | os.PathLike) -> str:
     """sha256 hex digest of a file, read in 1 MiB blocks."""
     import hashlib

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from render.atomic import save_npz
+from render.atomic import check_format, save_npz
 from render.errors import AvstimError
 
 FACE_FORMAT = "avstim-face/1"
@@ -260,12 +260,7 @@ class FaceModel:
         except Exception as exc:  # noqa: BLE001
             raise AvstimError(f"{path}: not a readable face model .npz ({exc.__class__.__name__}); "
                               "build one with 'avstim scans build'") from None
-        fmt = str(d["format"]) if "format" in d else FACE_FORMAT
-        if fmt != FACE_FORMAT:
-            raise AvstimError(f"{path}: field 'format' is {fmt!r}; this avstim reads {FACE_FORMAT!r} — "
-                              + ("the file was written by another avstim version: upgrade avstim or rebuild the "
-                                 "face with 'avstim scans build'" if fmt.startswith("avstim-face/") else
-                                 "it is not an avstim face model; build one with 'avstim scans build'"))
+        check_format(path, d, FACE_FORMAT, kind="face model", make="rebuild the face with 'avstim scans build'")
         fields = ("vertices", "faces", "face_part", "part_names", "modes", "marker_vertex", "marker_names",
                   "marker_map", "marker_map_bias", "weight_limit")
         for key in fields:
