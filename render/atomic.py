@@ -103,25 +103,41 @@ def sha256_file(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
+def output_blocker(path, *, include_self: bool = False) -> tuple[Path, str] | None:
+    """What stops ``path`` from being written (its missing folders created on the way):
+    ``(where, why)`` for the nearest existing place above it (``path`` itself too with
+    ``include_self``, for an output folder), ``why`` one of 'file' (a regular file where a
+    folder is needed), 'link' (a symbolic link to a missing place) and 'readonly'; else None."""
+    p = Path(path).absolute()
+    for q in ([p] if include_self else []) + list(p.parents):
+        if q.is_symlink() and not q.exists():
+            return q, "link"
+        if q.exists():
+            if not q.is_dir():
+                return q, "file"
+            return (q, "readonly") if not os.access(q, os.W_OK | os.X_OK) else None
+    return None
+
+
 def check_output_file(value, option: str, *, example: str = "out.npz") -> Path:
     """``value`` as the path of an output *file*, checked before any (long) work: not an
-    existing folder, and its nearest existing parent a writable folder (missing folders are
-    created on writing).  Raises :class:`render.errors.AvstimError` naming ``option``."""
+    existing folder, and nothing above it in the way (:func:`output_blocker`).  Raises
+    :class:`render.errors.AvstimError` naming ``option``."""
     from render.errors import AvstimError
 
     p = Path(value)
     if p.is_dir():
         raise AvstimError(f"{option} {value}: is an existing folder; pass a file path such as {p / example}")
-    for parent in p.absolute().parents:
-        if parent.is_symlink() and not parent.exists():
-            raise AvstimError(f"{option} {value}: {parent} is a symbolic link to a missing place "
-                              f"({os.readlink(parent)}); create its target or pass another output path")
-        if parent.exists():
-            if not parent.is_dir():
-                raise AvstimError(f"{option} {value}: {parent} is a file, not a folder, so nothing can be written "
-                                  "under it; pass an output path in a folder (or move that file)")
-            if not os.access(parent, os.W_OK | os.X_OK):
-                raise AvstimError(f"{option} {value}: folder {parent} is not writable; pass an output path in a "
-                                  "folder you can write to")
-            break
+    blocked = output_blocker(p)
+    if blocked is not None:
+        where, why = blocked
+        if why == "link":
+            why = (f"{where} is a symbolic link to a missing place ({os.readlink(where)}); create its target or "
+                   "pass another output path")
+        elif why == "file":
+            why = (f"{where} is a file, not a folder, so nothing can be written under it; pass an output path in "
+                   "a folder (or move that file)")
+        else:
+            why = f"folder {where} is not writable; pass an output path in a folder you can write to"
+        raise AvstimError(f"{option} {value}: {why}")
     return p

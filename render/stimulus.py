@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from render import backend
-from render.atomic import sha256_file, write_text
+from render.atomic import output_blocker, sha256_file, write_text
 from render.errors import AvstimError
 from render.frames import FaceRenderer, frame_seed
 from render.output import display_profile, publish, to_display, write_exr
@@ -93,8 +93,13 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
         raise AvstimError(f"--fps is {fps}; it must be a positive, finite number")
     if not stem or stem in (".", "..") or any(c in stem for c in "/\\\0"):
         raise AvstimError(f"--stem {stem!r}: give a plain file name stem without '/', '\\' (the files go into --out)")
-    if out_dir.exists() and not out_dir.is_dir():
-        raise AvstimError(f"--out {out_dir}: exists and is not a folder; pass a folder (it is created if missing)")
+    blocked = output_blocker(out_dir, include_self=True)
+    if blocked is not None:
+        where, why = blocked
+        what = {"file": "a file", "link": "a symbolic link to a missing place", "readonly": "not writable"}[why]
+        raise AvstimError(f"--out {out_dir}: " + ("exists and is not a folder" if where == out_dir.absolute() and
+                                                  why == "file" else f"cannot create the folder ({where} is {what})")
+                          + "; pass a writable folder (it is created if missing)")
     if bits not in BITS:
         raise AvstimError(f"--bits is {bits}; use one of {', '.join(map(str, BITS))}")
     vdepth = VIDEO_PRESETS[preset].depth(bits)
@@ -143,10 +148,7 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
     spec = renderer.spec  # as rendered (the sampler may round spp up)
 
     # outputs (temp names until complete)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise AvstimError(f"--out {out_dir}: cannot create the folder ({exc.strerror}); pass a writable folder") from None
+    out_dir.mkdir(parents=True, exist_ok=True)
     video_path = out_dir / f"{stem}.{VIDEO_PRESETS[preset].container}"
     sidecar_path = out_dir / f"{stem}.json"
     exr_dir = out_dir / f"{stem}_exr"

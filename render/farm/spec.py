@@ -11,7 +11,6 @@ from __future__ import annotations
 import difflib
 import itertools
 import math
-import os
 import re
 import tomllib
 from dataclasses import dataclass, field
@@ -450,18 +449,19 @@ def _check_align(ck, job: Job) -> None:
 
 
 def _check_out_dir(ck, text: str, out: Path) -> None:
-    """``out`` must be a folder or creatable as one (no regular file on the way)."""
-    p = out
-    while not p.exists() and p != p.parent:
-        p = p.parent
-    if p.is_dir():
-        if not os.access(p, os.W_OK | os.X_OK):
-            ck.fail(("job", "out"), f"cannot create or write the output folder {out}: {p} is not writable",
-                    "choose a folder you can write to, or fix its permissions")
+    """``out`` must be a folder or creatable as one (:func:`render.atomic.output_blocker`)."""
+    from render.atomic import output_blocker
+
+    blocked = output_blocker(out, include_self=True)
+    if blocked is None:
         return
-    what = "is" if p == out else f"lies below {p}, which is"
-    ck.fail(("job", "out"), f"output folder '{text}' {what} a file, not a folder",
-            "move that file away or point out to a folder")
+    where, why = blocked
+    if why == "readonly":
+        ck.fail(("job", "out"), f"cannot create or write the output folder {out}: {where} is not writable",
+                "choose a folder you can write to, or fix its permissions")
+    what = "is" if where == out.absolute() else f"lies below {where}, which is"
+    ck.fail(("job", "out"), f"output folder '{text}' {what} " + ("a file, not a folder" if why == "file" else
+            "a symbolic link to a missing place"), "move that file away or point out to a folder")
 
 
 def _check_track(ck, where: tuple, text: str, path: Path, sid: str) -> None:
