@@ -88,7 +88,6 @@ def cmd_render(args) -> int:
 
 def cmd_calibration(args) -> int:
     from render import calibration
-
     from render.atomic import check_output_file
 
     for opt, path, example in (("--json", args.json, "calibration.json"), ("--image", args.image, "chart.png")):

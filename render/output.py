@@ -91,8 +91,8 @@ def write_exr(path: Path, rgb: np.ndarray, *, frame: int, fps: float, inputs_sha
     noise in float32 hardly compresses), so frames are stored uncompressed by default.
 
     Header: BT.709 chromaticities, ``framenumber``, ``timeCode`` (SMPTE, non-drop, at the
-    nominal integer rate; frame pairs at 50/60 fps, none above 60: :func:`_timecode`), ``framesPerSecond`` (exact rational), the frame's time in
-    seconds and the inputs' sha256.
+    nominal integer rate; frame pairs at 50/60 fps, none above 60: :func:`_timecode`),
+    ``framesPerSecond`` (exact rational), the frame's time in seconds and the inputs' sha256.
     """
     import fractions
 

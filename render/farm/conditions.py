@@ -8,8 +8,8 @@ frame count never depends on a condition.
 SNR: ``10 log10(P_speech / P_noise)``, powers being mean squares over the whole stimulus
 (after dubbing and offset).  If the mix would clip, the whole mix is scaled down (the SNR
 is unchanged) and the gain is reported; with ``speech_level_dbfs`` the speech is first
-brought to that RMS level in every stimulus and a clipping mix is an error instead.  Noise is deterministic: its random generator is
-seeded from the job seed and the stimulus id.
+brought to that RMS level in every stimulus and a clipping mix is an error instead.  Noise
+is deterministic: its random generator is seeded from the job seed and the stimulus id.
 
 * ``white``: Gaussian white noise;
 * ``speech-shaped``: white noise filtered to the utterance's long-term average spectrum

@@ -23,7 +23,7 @@ import numpy as np
 from render.atomic import sha256_file  # noqa: F401  (re-exported for the farm modules)
 from render.errors import AvstimError
 from render.farm import conditions as cond
-from render.farm.spec import Job, Stimulus, _slug, noise_path
+from render.farm.spec import TRACK_FILE, Job, Stimulus, _slug, noise_path, track_file_kind
 
 log = logging.getLogger(__name__)
 
@@ -127,33 +127,25 @@ def _measured_track(st: Stimulus, fps: float):
     from estimation.models import load_pca, pca_rest
     from estimation.track import FaceTrack
 
-    fix = ("a track is a FaceTrack .npz (with pca_basis) or a GRID motion .npz (markers, head_pose, "
-           "marker_names, fps); fix track")
-    try:
-        z = np.load(st.track, allow_pickle=False)
-    except Exception as exc:  # noqa: BLE001 - spec.load_job checks this too; files can change in between
-        raise AvstimError(f"{st.track}: [[stimulus]] '{st.id}' track is not a track file "
-                          f"({exc.__class__.__name__}); {fix}") from None
-    if not hasattr(z, "files"):
-        raise AvstimError(f"{st.track}: [[stimulus]] '{st.id}' track is a single array, not a track file; {fix}")
-    with z:
-        files = set(z.files)
-        if "pca_basis" in files:
-            track = FaceTrack.load(st.track)
-        elif {"markers", "head_pose", "marker_names", "fps"} <= files:
+    try:  # checked by spec.load_job too; the file can change in between
+        kind = track_file_kind(st.track)
+    except ValueError as exc:
+        raise AvstimError(f"{st.track}: [[stimulus]] '{st.id}' track is not a track file ({exc}); "
+                          f"pass {TRACK_FILE} as track") from None
+    if kind == "facetrack":
+        track = FaceTrack.load(st.track)
+    else:
+        with np.load(st.track, allow_pickle=False) as z:
             markers = np.asarray(z["markers"], dtype=np.float64)
             pose = np.asarray(z["head_pose"], dtype=np.float64)
             names = tuple(z["marker_names"].tolist())
             rate = float(z["fps"])
-            pca = load_pca()
-            markers = _interp_nan(markers.reshape(len(markers), -1)).reshape(markers.shape)
-            pose = _interp_nan(pose)
-            track = FaceTrack(fps=rate, face_pcs=pca.transform(markers), head_pose=pose, pca_mean=pca.mean_,
-                              pca_basis=pca.components_, marker_names=names, source=f"measured: {st.track}",
-                              rest=pca_rest(pca))
-        else:
-            raise AvstimError(f"{st.track}: [[stimulus]] '{st.id}' track is neither a FaceTrack (.npz with "
-                              "pca_basis) nor a GRID motion file (markers, head_pose); pass one of those as track")
+        pca = load_pca()
+        markers = _interp_nan(markers.reshape(len(markers), -1)).reshape(markers.shape)
+        pose = _interp_nan(pose)
+        track = FaceTrack(fps=rate, face_pcs=pca.transform(markers), head_pose=pose, pca_mean=pca.mean_,
+                          pca_basis=pca.components_, marker_names=names, source=f"measured: {st.track}",
+                          rest=pca_rest(pca))
     if abs(track.fps - fps) > 1e-9:
         raise AvstimError(f"{st.track}: the track is at {track.fps:g} fps but the job renders at {fps:g}; "
                           f"set [job] fps = {track.fps:g}")

@@ -464,24 +464,35 @@ def _check_out_dir(ck, text: str, out: Path) -> None:
             "a symbolic link to a missing place"), "move that file away or point out to a folder")
 
 
-def _check_track(ck, where: tuple, text: str, path: Path, sid: str) -> None:
-    """A track is a FaceTrack .npz (pca_basis) or a GRID motion .npz (markers, head_pose, ...)."""
+TRACK_FILE = "a FaceTrack .npz (with pca_basis) or a GRID motion .npz (markers, head_pose, marker_names, fps)"
+
+
+def track_file_kind(path) -> str:
+    """'facetrack' or 'grid' for a track file (:data:`TRACK_FILE`); ValueError saying what
+    the file is otherwise.  Used by the job check and again when the plan reads it."""
     import numpy as np
 
-    what = "a FaceTrack .npz (with pca_basis) or a GRID motion .npz (markers, head_pose, marker_names, fps)"
-    fix = f"pass {what} as track, e.g. a ../shared/data/grid_s1/<id>.npz"
     try:
         z = np.load(path, allow_pickle=False)
     except Exception as exc:  # noqa: BLE001 - any unreadable file gets the same clear message
-        ck.fail(where, f"stimulus '{sid}': '{text}' is not a track file (not a NumPy .npz archive: "
-                f"{exc.__class__.__name__})", fix)
+        raise ValueError(f"not a NumPy .npz archive: {exc.__class__.__name__}") from None
     if not hasattr(z, "files"):
-        ck.fail(where, f"stimulus '{sid}': '{text}' is a single array (.npy), not a track file", fix)
+        raise ValueError("a single array (.npy)")
     with z:
         files = set(z.files)
-    if "pca_basis" not in files and not {"markers", "head_pose", "marker_names", "fps"} <= files:
-        ck.fail(where, f"stimulus '{sid}': '{text}' is not a track file (it holds "
-                f"{', '.join(sorted(files)) or 'no arrays'})", fix)
+    if "pca_basis" in files:
+        return "facetrack"
+    if {"markers", "head_pose", "marker_names", "fps"} <= files:
+        return "grid"
+    raise ValueError(f"it holds {', '.join(sorted(files)) or 'no arrays'}")
+
+
+def _check_track(ck, where: tuple, text: str, path: Path, sid: str) -> None:
+    try:
+        track_file_kind(path)
+    except ValueError as exc:
+        ck.fail(where, f"stimulus '{sid}': '{text}' is not a track file ({exc})",
+                f"pass {TRACK_FILE} as track, e.g. a ../shared/data/grid_s1/<id>.npz")
 
 
 def _check_display(ck, job: Job, allow_outside: bool) -> None:
