@@ -52,6 +52,17 @@ def _write_obj(path: Path, V: np.ndarray, F: np.ndarray, corner_uv: np.ndarray, 
     path.write_text("\n".join(lines) + "\n")
 
 
+TEXTURE_SIZES = (64, 16384)  # smallest and largest baked albedo, texels per side
+
+
+def check_texture_size(size, option: str = "bake_texture: size") -> int:
+    """``size`` (texels per side of the baked albedo) within :data:`TEXTURE_SIZES`."""
+    lo, hi = TEXTURE_SIZES
+    if not (lo <= int(size) <= hi):
+        raise AvstimError(f"{option} {size}: give {lo} to {hi} texels per side (default 2048)")
+    return int(size)
+
+
 def bake_texture(scan, vertices: np.ndarray, faces: np.ndarray, corner_uv: np.ndarray, out_png, *,
                  size: int = 2048, max_dist_mm: float = 1.5) -> dict:
     """Bake ``scan``'s texture into the UV layout ``corner_uv`` of a mesh lying on the scan.
@@ -90,8 +101,7 @@ def bake_texture(scan, vertices: np.ndarray, faces: np.ndarray, corner_uv: np.nd
                           "pass a textured scan (and --texture if the image is a separate file)")
     if not (np.isfinite(max_dist_mm) and max_dist_mm > 0):
         raise AvstimError(f"bake_texture: max_dist_mm={max_dist_mm!r}; give a positive distance in mm")
-    if not (64 <= int(size) <= 16384):
-        raise AvstimError(f"bake_texture: size={size}; use 64 to 16384 texels")
+    check_texture_size(size)
     mi = backend.mitsuba("rgb")
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="avstim-bake-") as tmp:

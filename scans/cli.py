@@ -15,9 +15,9 @@ from pathlib import Path
 
 
 def _out(value, option: str, example: str):
-    from render.atomic import check_output_file as output_file
+    from render.atomic import check_output_file
 
-    return output_file(value, option, example=example)
+    return check_output_file(value, option, example=example)
 
 
 def cmd_build(args) -> int:
@@ -25,9 +25,8 @@ def cmd_build(args) -> int:
 
     check_variance(args.variance, "--variance")
     if not args.registered:
-        given = [opt for opt, v, default in (("--variance", args.variance, 0.99), ("--markers", args.markers, "speaker"),
-                                             ("--marker-field", args.marker_field, "loo"),
-                                             ("--marker-noise", args.marker_noise, 0.5)) if v != default]
+        given = ["--" + n.replace("_", "-") for n in ("variance", "markers", "marker_field", "marker_noise")
+                 if getattr(args, n) != args.parser.get_default(n)]
         if given:
             from render.errors import AvstimError
 
@@ -140,8 +139,9 @@ def cmd_talk(args) -> int:
         if Path(args.sheet).suffix.lower() not in (".png", ".jpg", ".jpeg"):
             raise AvstimError(f"--sheet {args.sheet}: the contact sheet is an 8-bit image; end the name in .png or "
                               ".jpg")
-    if not (64 <= args.texture_size <= 16384):
-        raise AvstimError(f"--texture-size {args.texture_size}: give 64 to 16384 texels (default 2048)")
+    from scans.bake import check_texture_size
+
+    check_texture_size(args.texture_size, "--texture-size")
     if args.texture and not Path(args.texture).is_file():
         raise AvstimError(f"--texture {args.texture}: file not found; pass the scan's albedo image (PNG/JPEG) "
                           "or leave --texture out")
@@ -202,7 +202,7 @@ def register(subparsers):
     b.add_argument("--marker-noise", type=float, default=0.5, metavar="MM",
                    help="with --registered: per-axis SD of the markers' measurement noise the field allows for "
                         "(default 0.5 mm)")
-    b.set_defaults(func=cmd_build)
+    b.set_defaults(func=cmd_build, parser=b)
     f = sub.add_parser("fit", help="register a template to one subject's posture scans")
     _template_args(f)
     f.add_argument("--out", required=True, help="registered postures .npz")

@@ -17,7 +17,7 @@ import json
 import logging
 from pathlib import Path
 
-from render.atomic import check_output_file as output_file
+from render.atomic import check_output_file
 from render.atomic import write_text as _atomic_write_text
 from render.errors import AvstimError
 
@@ -43,7 +43,7 @@ def cmd_evaluate_emg(args) -> int:
         from .plots import require_matplotlib
 
         require_matplotlib()
-    json_out = output_file(args.json, "--json", example="ev.json")  # before the evaluation
+    json_out = check_output_file(args.json, "--json", example="ev.json")  # before the evaluation
     res = evaluate_emg(_data_dir(args.data), models_dir=args.models, methods=tuple(args.methods),
                        plots_dir=args.plots)
     _atomic_write_text(json_out, json.dumps(res, indent=2) + "\n")
@@ -64,7 +64,7 @@ def cmd_run_emg(args) -> int:
     out = Path(args.out)
     if out.suffix != ".npz":
         raise AvstimError(f"--out {out}: track files are .npz; pass a path ending in .npz")
-    output_file(out, "--out", example="track.npz")
+    check_output_file(out, "--out", example="track.npz")
     track = track_from_emg(args.emg, fps=positive_fps(args.fps, "--fps"), method=args.method)
     track.save(out)
     print(out)

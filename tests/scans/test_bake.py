@@ -115,7 +115,7 @@ def test_bake_leaves_unseen_parts_to_the_fill(tmp_path):
 @pytest.mark.parametrize("name, kw, match", [
     ("no texture", dict(texture=None), r"no texture coordinates or texture image"),
     ("bad corner uv", dict(corner=np.zeros((1, 3, 2))), r"corner_uv has shape \(1, 3, 2\)"),
-    ("bad size", dict(size=8), r"size=8; use 64 to 16384"),
+    ("bad size", dict(size=8), r"size 8: give 64 to 16384"),
     ("bad distance", dict(max_dist_mm=0.0), r"max_dist_mm=0.0"),
     ("template off the scan", dict(lift=50.0), r"no texel of the template found a point of the scan within 1 mm"),
 ])
