@@ -66,6 +66,19 @@ OPTIONS = {
     "oidn8-fixed": (8, "oidn", _FIXED, {}),
     "oidn4-fixed": (4, "oidn", _FIXED, {}),
     "oidn8-fast-fixed": (8, "oidn", _FIXED, {"quality": "fast"}),
+    # cheaper frames for the demo's time budget (issue 16): OIDN's fast network, Russian roulette
+    # from depth 2 (rr2), fewer samples
+    "oidn16-fast-fixed": (16, "oidn", _FIXED, {"quality": "fast"}),
+    "oidn16-rr2-fixed": (16, "oidn", {**_FIXED, "rr_depth": 2}, {}),
+    "oidn16-fast-rr2-fixed": (16, "oidn", {**_FIXED, "rr_depth": 2}, {"quality": "fast"}),
+    "oidn12-fixed": (12, "oidn", _FIXED, {}),
+    "oidn12-rr2-fixed": (12, "oidn", {**_FIXED, "rr_depth": 2}, {}),
+    "oidn12-fast-fixed": (12, "oidn", _FIXED, {"quality": "fast"}),
+    "oidn12-rr3-fixed": (12, "oidn", {**_FIXED, "rr_depth": 3}, {}),
+    "oidn16-fast-rr2-d4-fixed": (16, "oidn", {**_FIXED, "rr_depth": 2, "max_depth": 4}, {"quality": "fast"}),
+    "oidn14-fast-rr2-fixed": (14, "oidn", {**_FIXED, "rr_depth": 2}, {"quality": "fast"}),
+    "oidn16-fast-rr1-fixed": (16, "oidn", {**_FIXED, "rr_depth": 1}, {"quality": "fast"}),
+    "oidn16-fast-rr2-guide2-fixed": (16, "oidn", {**_FIXED, "rr_depth": 2}, {"quality": "fast", "guide_spp": 2}),
 }
 FLIP_FRAMES = 4
 # close-up boxes (x0, y0, x1, y1) as fractions of the frame (perception preset, default face)
@@ -76,15 +89,24 @@ def load() -> tuple[float, float, float]:
     return os.getloadavg()
 
 
-def still_renderer(face, w, h, spp, denoise, overrides=None, denoiser_kw=None):
-    spec = presets.get("perception", width=w, height=h, spp=spp, denoise=denoise, **(overrides or {}))
-    r = FaceRenderer(face, spec)
-    if denoiser_kw and r._denoiser is not None:  # a non-default denoiser setting (benchmark only)
-        from render import denoise as dn
+def _pinned(denoise, overrides, denoiser_kw) -> dict:
+    """The option's scene overrides with what its name leaves out pinned to the values the names
+    meant before those fields existed: Russian roulette from depth 5 (Mitsuba's default) and, when
+    denoised, OIDN quality 'high'."""
+    out = {"rr_depth": 5, **(overrides or {})}
+    if denoise != "off":
+        out.setdefault("denoise_quality", (denoiser_kw or {}).get("quality", "high"))
+    return out
 
-        r._denoiser.close()
-        r._denoiser = dn.make(denoise, **denoiser_kw)
-        r.denoise_summary = dict(r._denoiser.summary(), spp=r.spp)
+
+def still_renderer(face, w, h, spp, denoise, overrides=None, denoiser_kw=None):
+    """A FaceRenderer of the still face (scene overrides :func:`_pinned`); ``denoiser_kw``
+    {"quality": ...} is the scene's ``denoise_quality``, {"guide_spp": n} the guide pass's spp."""
+    overrides = _pinned(denoise, overrides, denoiser_kw)
+    spec = presets.get("perception", width=w, height=h, spp=spp, denoise=denoise, **overrides)
+    r = FaceRenderer(face, spec)
+    if (denoiser_kw or {}).get("guide_spp"):  # a guide pass of other than render.denoise.GUIDE_SPP (benchmark only)
+        r._guide_spp = lambda n=int(denoiser_kw["guide_spp"]): n
     r.set_vertices(r.posed_vertices(np.zeros(face.n_modes), np.zeros(6)))
     return r, spec
 
@@ -178,6 +200,16 @@ def run_options(face, w, h, frames, opts, ref, white, face_m, back_m, motion_fra
                   "load_median": float(np.median([la[0] for la in loads])),
                   "load_range": [float(min(la[0] for la in loads)), float(max(la[0] for la in loads))]}
     return res, firsts
+
+
+def _is_default(option, spec: dict) -> bool:
+    """Whether a benchmark option renders as the preset ``spec`` does (spp, denoiser and its
+    quality, sample seed, path depths)."""
+    spp, denoise, overrides, kw = option
+    if set(kw) - {"quality"}:
+        return False
+    eff = dict(_pinned(denoise, overrides, kw), spp=spp, denoise=denoise)
+    return all(spec.get(k) == v for k, v in eff.items())
 
 
 def _box(img, box):
@@ -323,8 +355,7 @@ def main(argv=None) -> int:
               f"acceptance (SD face <= 1, background <= 0.5, CPU <= 1.5x, FLIP <= raw16): {'yes' if ok else 'no'}")
     if a.crops:
         new = presets.get("perception")
-        name = next((o for o in opts if OPTIONS[o][0] == new["spp"] and OPTIONS[o][1] == new["denoise"]
-                     and OPTIONS[o][2].get("sample_seed") == new["sample_seed"] and not OPTIONS[o][3]), None)
+        name = next((o for o in opts if _is_default(OPTIONS[o], new)), None)
         sheet = {"raw16": firsts["raw16"]}
         if name and name != "raw16":
             sheet[name] = firsts[name]

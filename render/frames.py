@@ -128,7 +128,7 @@ def denoise_summary(spec: dict, denoiser=None) -> dict:
     method = presets.denoise_method(spec)
     if method == "off":
         return {"denoiser": "off", "spp": spp, "sample_seed": seed}
-    d = denoiser if denoiser is not None else denoise.make(method, threads=1)
+    d = denoiser if denoiser is not None else denoise.make(method, threads=1, quality=presets.denoise_quality(spec))
     out = {k: v for k, v in d.summary().items() if k != "threads"}
     return dict(out, spp=spp, guide_spp=min(denoise.GUIDE_SPP, spp), guide_integrator=f"aov {denoise.AOV_SPEC}",
                 sample_seed=seed)
@@ -230,7 +230,7 @@ class FaceRenderer:
         if self._eye_rig is not None:
             shapes.update(self._eye_shapes(iris))
         d = presets.mitsuba_dict(scene, shapes, mi=mi)
-        d["integrator"] = mats.integrator_for(skin_mode, scene["max_depth"])
+        d["integrator"] = mats.integrator_for(skin_mode, scene["max_depth"], presets.rr_depth(scene))
         self.scene = presets.load_scene(d, mi=mi)
         self.params = mi.traverse(self.scene)
         self._keys = [f"{name}.vertex_positions" for name, _, _ in self._parts]
@@ -251,7 +251,8 @@ class FaceRenderer:
 
         self.denoise = presets.denoise_method(self.spec)
         self.sample_seed = presets.sample_seed_mode(self.spec)
-        self._denoiser = denoise.make(self.denoise)
+        self._denoiser = denoise.make(self.denoise, quality=presets.denoise_quality(self.spec)) \
+            if self.denoise != "off" else None
         self._guides = None
         self.last_raw = None  # the frame before denoising, of the last render_current
         self.denoise_summary = denoise_summary(self.spec, self._denoiser)

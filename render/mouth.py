@@ -212,8 +212,13 @@ class MouthMeter:
         area = int(opening.sum())
         if self.teeth_tris is None:
             return area, None
-        teeth = raster(p2[self.teeth_tris], *box) & opening
-        return area, int(teeth.sum())
+        if area == 0:  # lips closed: no teeth can show (and no need to raster them)
+            return 0, 0
+        # the teeth only within the opening's own bounding box (the lips' box is ~3x taller)
+        r_in, c_in = np.nonzero(opening)
+        r0, r1, c0, c1 = r_in.min(), r_in.max() + 1, c_in.min(), c_in.max() + 1
+        teeth = raster(p2[self.teeth_tris], box[0] + int(c0), box[1] + int(r0), int(c1 - c0), int(r1 - r0))
+        return area, int((teeth & opening[r0:r1, c0:c1]).sum())
 
     def measure(self, vertices: np.ndarray) -> dict:
         """Descriptors of one frame: posed vertices (N, 3) world mm -> {column: value}

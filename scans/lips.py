@@ -186,8 +186,9 @@ def lip_triangles(face) -> tuple[np.ndarray, np.ndarray]:
 
 def _section(V, tris, cx):
     """Segments (n, 2 ends, (y, z)) where the plane x = cx cuts the triangles tris (T, 3)."""
-    P = V[tris]
-    x = P[..., 0] - cx
+    x = V[tris, 0] - cx
+    cut = (x.min(1) <= 0) & (x.max(1) >= 0)  # only these can cross the plane (same rows, same order)
+    P, x = V[tris[cut]], x[cut]
     segs = []
     for a, b in ((0, 1), (1, 2), (2, 0)):
         xa, xb = x[:, a], x[:, b]

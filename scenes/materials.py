@@ -130,11 +130,12 @@ def skin_medium() -> dict:
             "phase": {"type": "isotropic"}, "scale": top}
 
 
-def integrator_for(mode: str, max_depth: int) -> dict:
-    """``path`` for surface skin, ``volpath`` (deeper, for scattering in the medium) for subsurface."""
+def integrator_for(mode: str, max_depth: int, rr_depth: int = 5) -> dict:
+    """``path`` for surface skin, ``volpath`` (deeper, for scattering in the medium) for subsurface;
+    ``rr_depth``: the depth at which Russian roulette starts (surface mode)."""
     if mode == "subsurface":
         return {"type": "volpath", "max_depth": max(int(max_depth), 64), "rr_depth": 16}
-    return {"type": "path", "max_depth": int(max_depth)}
+    return {"type": "path", "max_depth": int(max_depth), "rr_depth": int(rr_depth)}
 
 
 def for_part(part: str, **skin_kw) -> dict:

@@ -47,6 +47,13 @@ _BASE = {
     # multijitter with the ambient weight 0.1 (the default), 0.55x with weight 1, 0.46x
     # stratified, 6.2x independent.
     "max_depth": 5, "sampler": "multijitter",
+    # path depth at which Russian roulette starts ending paths of low throughput (Mitsuba's
+    # 'rr_depth'; its default 5 never fires at max_depth 5).  2, with the fast denoiser below, from
+    # benchmarks/temporal_noise.py (hero face, 320x240, 2026-12-23, docs/denoising.md): render_current
+    # CPU time 0.830 s/frame against 1.049 s (rr_depth 5, OIDN 'high'), FLIP vs 1024 spp 0.0280
+    # against 0.0262 (raw 16 spp: 0.0360), close-ups mouth/eye/cheek 0.0475/0.0480/0.0438 against
+    # 0.0464/0.0449/0.0436 (raw 16 spp: 0.0545/0.0515/0.0536) -- what it takes for the demo's time
+    "rr_depth": 2,
     "camera": {"distance_mm": 700.0, "focal_mm": 85.0, "target": [0.0, -38.0, 0.0], "height_mm": 0.0},
     "background": {"reflectance": [0.18, 0.18, 0.18], "distance_mm": 450.0, "size_mm": 4000.0},
     "environment": 0.02,  # dim uniform ambient (room bounce), relative radiance
@@ -59,6 +66,8 @@ _BASE = {
     # 0.73 code values on the face, 0.25 on the backdrop (raw 16 spp: 5.53, 2.45), FLIP vs a
     # 1024-spp reference 0.0214 (raw 0.0357), 1.37x raw 16 spp's CPU time
     "denoise": "oidn",
+    # OIDN's network size ('high' | 'balanced' | 'fast'; see rr_depth above for what 'fast' costs)
+    "denoise_quality": "fast",
     # 'fixed': every frame is path traced with the same sample seed (FIXED_SEED), so the error
     # left after denoising is the same from frame to frame (no flicker; Blender Cycles'
     # default, its seed is not animated); 'frame': a new seed per frame (the stimulus rule
@@ -108,8 +117,8 @@ def get(name: str, **overrides) -> dict:
 
 
 def validate(spec: dict) -> None:
-    for key in ("width", "height", "spp"):
-        v = spec.get(key)
+    for key in ("width", "height", "spp", "max_depth", "rr_depth"):
+        v = spec.get(key, 1 if key in ("max_depth", "rr_depth") else None)
         if not isinstance(v, (int, np.integer)) or v < 1:
             raise AvstimError(f"scene field '{key}' is {v!r}; it must be a positive integer")
     if not (isinstance(spec.get("fps"), (int, float)) and spec["fps"] > 0):
@@ -118,12 +127,16 @@ def validate(spec: dict) -> None:
         raise AvstimError(f"scene field 'sampler' is {spec['sampler']!r}; use stratified, multijitter, "
                           "ldsampler or independent")
     check_denoise(denoise_method(spec))
+    if denoise_quality(spec) not in DENOISE_QUALITIES:
+        raise AvstimError(f"scene field 'denoise_quality' is {spec['denoise_quality']!r}; use one of "
+                          f"{', '.join(DENOISE_QUALITIES)} (OIDN's network: 'high' the largest, 'fast' the smallest)")
     if sample_seed_mode(spec) not in SAMPLE_SEEDS:
         raise AvstimError(f"scene field 'sample_seed' is {spec['sample_seed']!r}; use 'fixed' (the same sample "
                           "seed every frame: no flicker) or 'frame' (a new seed per frame)")
 
 
 DENOISE_METHODS = ("oidn", "off")  # render.denoise implements them
+DENOISE_QUALITIES = ("high", "balanced", "fast")  # OIDN's filter quality levels
 DEFAULT_DENOISE = "oidn"
 
 
@@ -141,9 +154,19 @@ def denoise_method(spec: dict) -> str:
     return spec.get("denoise", "off")
 
 
+def denoise_quality(spec: dict) -> str:
+    """The spec's OIDN quality; a spec without the field was denoised at 'high'."""
+    return spec.get("denoise_quality", "high")
+
+
 def sample_seed_mode(spec: dict) -> str:
     """The spec's ``sample_seed`` mode; a spec without the field used a seed per frame: 'frame'."""
     return spec.get("sample_seed", "frame")
+
+
+def rr_depth(spec: dict) -> int:
+    """The spec's Russian-roulette depth; a spec without the field used Mitsuba's default, 5."""
+    return int(spec.get("rr_depth", 5))
 
 
 def fov_deg(spec: dict) -> float:
@@ -218,7 +241,7 @@ def mitsuba_dict(spec: dict, shapes: dict, *, mi) -> dict:
     sampler = {"type": spec["sampler"], "sample_count": int(spec["spp"])}
     d = {
         "type": "scene",
-        "integrator": {"type": "path", "max_depth": int(spec["max_depth"])},
+        "integrator": {"type": "path", "max_depth": int(spec["max_depth"]), "rr_depth": rr_depth(spec)},
         "sensor": {
             "type": "perspective",
             "fov": fov_deg(spec), "fov_axis": "x",
