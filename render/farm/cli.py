@@ -43,17 +43,19 @@ def cmd_run(args) -> int:
 
 
 def cmd_check(args) -> int:
-    from render.farm.spec import load_job
+    from render.farm import plan as planmod
+    from render.farm.spec import design_summary, load_job
 
     job = load_job(args.job)
     if not args.quick:
-        from render.farm import plan as planmod
-
         planmod.build(job)  # what 'farm run' does before rendering: reads every input, mixes the audio
     units = {(c.stimulus, c.head, c.blinks, c.gaze) for c in job.conditions}
     print(f"{job.path}: OK: {len(job.stimuli)} utterances, {len(job.conditions)} stimuli "
           f"({' x '.join(f'{k} {len(v)}' for k, v in job.axes.items()) or 'no condition axes'}), "
           f"{len(units)} videos to render; output {job.out}")
+    for line in design_summary(job):
+        print(line)
+    print("stimuli:")
     for c in job.conditions:
         print(f"  {c.id}")
     return 0

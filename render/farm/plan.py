@@ -353,10 +353,10 @@ def _face_sha256(face_model, face_path) -> str:
 def _stimulus_audio(job: Job, c, u: _Utterance, utts: dict, uid: str) -> StimPlan:
     n, sr = len(u.audio), u.sr
     duration = n / sr
-    if c.audio_from in ("self", c.stimulus):
+    if c.congruent:
         speech, words = u.audio.copy(), list(u.words)
     else:
-        d = utts[c.audio_from]
+        d = utts[c.audio_id]
         src = d.audio
         if d.sr != sr:
             from estimation.audio import resample

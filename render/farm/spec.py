@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import difflib
 import itertools
+import logging
 import math
 import re
 import tomllib
@@ -21,11 +22,14 @@ from typing import NamedTuple
 from render.errors import AvstimError
 from render.farm.tomlpos import Locator
 
+log = logging.getLogger(__name__)
+
 REGISTRY_AUDIO = {"arctic_a0007": "CMU ARCTIC arctic_a0007.wav (fetched by scans.assets.arctic_audio)"}
 MOTIONS = ("audio", "measured", "emg")
 HEAD_FIXED = ("measured", "from_f0", "none", "reversed")
 NOISES_FIXED = ("white", "speech-shaped")
 AXES = ("head", "snr_db", "noise", "av_offset_ms", "audio_from", "blinks", "gaze")
+AUDIO_OWN = ("self", "congruent")  # audio_from levels naming the video's own audio
 BLINKS = ("speech", "none")  # estimation.eyes.blinks.BLINK_METHODS
 DEFAULT_CHUNK = 8
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
@@ -112,7 +116,7 @@ _COND_KEYS = {
     "snr_db": ("list of numbers (inf = no noise)", "snr_db = [inf, 0, -6]"),
     "noise": ('list of "white", "speech-shaped" or noise file paths', 'noise = ["white"]'),
     "av_offset_ms": ("list of numbers (positive = audio later)", "av_offset_ms = [0, 120]"),
-    "audio_from": ('list of "self" or stimulus ids', 'audio_from = ["self", "other_id"]'),
+    "audio_from": ('list of "self", "congruent" or stimulus ids', 'audio_from = ["congruent", "other_id"]'),
     "blinks": ('list of "speech" (blinks timed to the speech) or "none"', 'blinks = ["speech", "none"]'),
     "gaze": ('list of "camera" or "averted:<deg>" (positive: toward the talker\'s right)',
              'gaze = ["camera", "averted:10"]'),
@@ -154,6 +158,29 @@ class Condition:
                 "av_offset_ms": self.av_offset_ms, "audio_from": self.audio_from, "blinks": self.blinks,
                 "gaze": self.gaze}
 
+    @property
+    def audio_id(self) -> str:
+        """The [[stimulus]] whose audio is heard: its own for ``"self"`` / ``"congruent"``, else ``audio_from``."""
+        return self.stimulus if self.audio_from in AUDIO_OWN else self.audio_from
+
+    @property
+    def congruent(self) -> bool:
+        """The video's own utterance is heard (not a dub)."""
+        return self.audio_id == self.stimulus
+
+
+@dataclass
+class Design:
+    """How ``[conditions]`` became :attr:`Job.conditions` (:func:`expand`): the product of the axes, less
+    the cells ``exclude`` names, less the own-id ``audio_from`` cells a ``"congruent"`` level replaces,
+    less the cells that duplicate an earlier one (merged: the first is kept, a note is logged)."""
+
+    exclude: list = field(default_factory=list)  # the exclude tables: {key: [values]} (stimulus or an axis)
+    product: int = 0  # cells in the full product
+    excluded: list = field(default_factory=list)  # ids of the cells an exclude table removed
+    replaced: list = field(default_factory=list)  # ids of the own-id audio_from cells "congruent" replaced
+    merged: list = field(default_factory=list)  # (dropped, kept Condition, why they are the same item)
+
 
 @dataclass
 class Job:
@@ -184,6 +211,7 @@ class Job:
     stimuli: list = field(default_factory=list)
     axes: dict = field(default_factory=dict)  # only the axes the file names
     conditions: list = field(default_factory=list)
+    design: Design = field(default_factory=Design)  # [conditions] exclude and what expand dropped
 
     def stimulus(self, sid: str) -> Stimulus:
         return next(s for s in self.stimuli if s.id == sid)
@@ -433,9 +461,13 @@ def _stimulus_audio(ck: _Checker, w: tuple, audio_ref: str, job: Job, allow_outs
 
 
 def _conditions(ck: _Checker, cond_t: dict, job: Job, ids: set, allow_outside: bool) -> None:
-    """The ``[conditions]`` axes onto ``job.axes`` and their product onto ``job.conditions``."""
+    """The ``[conditions]`` axes onto ``job.axes``, their ``exclude`` tables onto ``job.design`` and
+    the design's cells (:func:`expand`) onto ``job.conditions``."""
     for key, value in cond_t.items():
-        job.axes[key] = _axis(ck, key, value, ids, job, allow_outside)
+        if key != "exclude":
+            job.axes[key] = _axis(ck, key, value, ids, job, allow_outside)
+    if "exclude" in cond_t:
+        job.design.exclude = _exclude(ck, cond_t["exclude"], job, ids)
     _check_align(ck, job)
     for st in job.stimuli:
         for h in job.axes.get("head", []):
@@ -444,6 +476,10 @@ def _conditions(ck: _Checker, cond_t: dict, job: Job, ids: set, allow_outside: b
                         f"motion (motion = \"{st.motion}\")",
                         'give that stimulus motion = "measured" and a track, or use "from_f0" / "none"')
     job.conditions = expand(job)
+    if not job.conditions:
+        ck.fail(("conditions", "exclude"), f"the exclude tables remove all {job.design.product} cells of the design",
+                "exclude fewer cells")
+    _log_design(job)
     cids: dict[str, Condition] = {}
     for c in job.conditions:
         if c.id in cids:
@@ -452,10 +488,85 @@ def _conditions(ck: _Checker, cond_t: dict, job: Job, ids: set, allow_outside: b
         cids[c.id] = c
 
 
+_EXCLUDE_EXAMPLE = 'exclude = [{audio_from = "self", snr_db = 0}]'
+
+
+def _exclude(ck: _Checker, value, job: Job, ids: set) -> list[dict]:
+    """``[conditions] exclude``: a list of tables ``{key = value or [values]}``, each key ``stimulus``
+    or an axis the job varies, each value one of its levels; returns them as ``{key: [values]}``."""
+    w = ("conditions", "exclude")
+    if not isinstance(value, list) or not all(isinstance(t, dict) for t in value):
+        ck.fail(w, f"{value!r} is not a list of tables", f"write e.g. {_EXCLUDE_EXAMPLE}")
+    valid = ["stimulus", *job.axes]
+    out = []
+    for k, table in enumerate(value, start=1):
+        if not table:
+            ck.fail(w, f"table #{k} is empty (it would exclude every cell)",
+                    f"name the levels of the cells to drop, e.g. {_EXCLUDE_EXAMPLE}")
+        norm = {}
+        for key, v in table.items():
+            if key not in valid:
+                close = difflib.get_close_matches(key, valid, n=1)
+                hint = f"did you mean '{close[0]}'? " if close else ""
+                ck.fail(w, f"table #{k}: '{key}' is neither 'stimulus' nor an axis of [conditions]",
+                        f"{hint}use one of {', '.join(valid)}")
+            levels = sorted(ids) if key == "stimulus" else job.axes[key]
+            norm[key] = []
+            for x in v if isinstance(v, list) else [v]:
+                x = float(x) if _is_num(x) else x
+                if x not in levels:
+                    shown = ", ".join(_level_text(lv) for lv in levels)
+                    ck.fail(w, f"table #{k}: {key} = {_level_text(x)} is not a level of "
+                            + ("the [[stimulus]] ids" if key == "stimulus" else f"[conditions] {key}") + f" ({shown})",
+                            "use one of those levels")
+                norm[key].append(x)
+        out.append(norm)
+    return out
+
+
+def _level_text(v) -> str:
+    if _is_num(v):
+        return f"{v:g}"
+    return repr(v) if not isinstance(v, str) else f'"{v}"'
+
+
+def _log_design(job: Job) -> None:
+    d = job.design
+    if d.replaced:
+        log.info("%s: audio_from \"congruent\" replaces %d own-id cell(s) (%s)", job.path, len(d.replaced),
+                 ", ".join(d.replaced[:3]) + (", ..." if len(d.replaced) > 3 else ""))
+    if d.merged:
+        fix = []
+        for dup, kept, _ in d.merged:
+            t = _exclude_text(dup, kept)
+            if t not in fix:
+                fix.append(t)
+        dup, kept, why = d.merged[0]
+        log.warning("%s: %d cell(s) of [conditions] are the same item (video and audio) as an earlier cell and were "
+                    "merged into it, e.g. %s = %s (%s); to drop them explicitly write exclude = [%s] in [conditions]%s",
+                    job.path, len(d.merged), dup.id, kept.id, why,
+                    ", ".join(fix[:3]) + (", ..." if len(fix) > 3 else ""),
+                    ' (or use audio_from "congruent")' if any("audio_from" in t for t in fix) else "")
+
+
+def _exclude_text(dup: Condition, kept: Condition) -> str:
+    """An exclude table (TOML) that removes ``dup`` and not ``kept``, two cells of one stimulus that
+    are the same item."""
+    keys = {}
+    if dup.audio_from != kept.audio_from or dup.head != kept.head:
+        keys["stimulus"] = dup.stimulus
+    for key in ("head", "audio_from"):
+        if getattr(dup, key) != getattr(kept, key):
+            keys[key] = getattr(dup, key)
+    if dup.noise != kept.noise:
+        keys.update(snr_db=dup.snr_db, noise=dup.noise)
+    return "{" + ", ".join(f"{k} = {_level_text(v)}" for k, v in keys.items()) + "}"
+
+
 def _axis(ck: _Checker, key: str, value, ids: set, job: Job, allow_outside: bool) -> list:
     """One ``[conditions]`` axis: a list of distinct, valid values."""
     if key not in _COND_KEYS:
-        _unknown(ck, ("conditions",), key, list(_COND_KEYS))
+        _unknown(ck, ("conditions",), key, [*_COND_KEYS, "exclude"])
     example = _COND_KEYS[key][1]
     w = ("conditions", key)
     if not isinstance(value, list):
@@ -475,7 +586,33 @@ def _default_head(st: Stimulus) -> str:
 
 
 def expand(job: Job) -> list[Condition]:
-    """The condition product, stimuli outermost, axes in :data:`AXES` order."""
+    """The design's cells: the condition product (stimuli outermost, axes in :data:`AXES` order), less
+    the cells an exclude table matches (every key it names has one of its values), less the own-id
+    ``audio_from`` cells where the job has a ``"congruent"`` level (that cell replaces them), less
+    the cells that are the same item as an earlier one (:func:`item_key`; merged, the first kept).
+    What was dropped is recorded in ``job.design``."""
+    d = job.design
+    d.excluded, d.replaced, d.merged = [], [], []
+    product = _product(job)
+    d.product = len(product)
+    congruent = "congruent" in job.axes.get("audio_from", ())
+    out, seen = [], {}
+    for c in product:
+        if any(_matches(c, t) for t in d.exclude):
+            d.excluded.append(c.id)
+        elif congruent and c.audio_from == c.stimulus:
+            d.replaced.append(c.id)
+        else:
+            key = item_key(job, c)
+            if key in seen:
+                d.merged.append((c, seen[key], _why_same(seen[key], c)))
+            else:
+                seen[key] = c
+                out.append(c)
+    return out
+
+
+def _product(job: Job) -> list[Condition]:
     out = []
     for st in job.stimuli:
         lists = [job.axes.get("head", [_default_head(st)]), job.axes.get("snr_db", [math.inf]),
@@ -487,6 +624,49 @@ def expand(job: Job) -> list[Condition]:
                       "audio_from": src, "blinks": blinks, "gaze": gaze}
             out.append(Condition(id=condition_id(st.id, values, job.axes), stimulus=st.id, **values))
     return out
+
+
+def _matches(c: Condition, table: dict) -> bool:
+    values = c.values()
+    return all((c.stimulus if key == "stimulus" else values[key]) in levels for key, levels in table.items())
+
+
+def item_key(job: Job, c: Condition) -> tuple:
+    """What decides a stimulus's video and audio: two cells with the same key are the same item
+    (identical frames and audio).  ``other:<own id>`` is the stimulus's own head motion, ``self`` /
+    ``congruent`` / its own id its own audio, and the noise does not matter without noise (inf dB)."""
+    head = _default_head(job.stimulus(c.stimulus)) if c.head == f"other:{c.stimulus}" else c.head
+    noise = c.noise if math.isfinite(c.snr_db) else None
+    return (c.stimulus, head, c.blinks, c.gaze, c.audio_id, c.snr_db, noise, c.av_offset_ms)
+
+
+def _why_same(kept: Condition, dup: Condition) -> str:
+    why = []
+    if kept.audio_from != dup.audio_from:
+        why.append(f"audio_from \"{dup.audio_from}\" and \"{kept.audio_from}\" are both {dup.stimulus}'s own audio")
+    if kept.head != dup.head:
+        why.append(f"head \"{dup.head}\" is {dup.stimulus}'s own head motion, as \"{kept.head}\"")
+    if kept.noise != dup.noise:
+        why.append("no noise at snr_db = inf, whatever the noise")
+    return ", ".join(why) or "the same values"
+
+
+def design_summary(job: Job) -> list[str]:
+    """Lines for ``farm check``: the cells of the design, in total and per stimulus and axis level."""
+    d, cs = job.design, job.conditions
+    lines = [f"design: {d.product} cells in the product, {len(d.excluded)} excluded, {len(d.replaced)} replaced "
+             f"by audio_from \"congruent\", {len(d.merged)} merged as duplicates: {len(cs)} stimuli"]
+    per = {"stimulus": [st.id for st in job.stimuli], **job.axes}
+    for key, levels in per.items():
+        counts = [(lv, sum(1 for c in cs if (c.stimulus if key == "stimulus" else c.values()[key]) == lv))
+                  for lv in levels]
+        lines.append(f"  {key}: " + ", ".join(f"{lv:g} {n}" if _is_num(lv) else f"{lv} {n}" for lv, n in counts))
+    if "audio_from" in job.axes:
+        n = sum(c.congruent for c in cs)
+        lines.append(f"  audio heard: congruent (own) {n}, dubbed {len(cs) - n}")
+    for dup, kept, why in d.merged:
+        lines.append(f"  merged: {dup.id} = {kept.id} ({why})")
+    return lines
 
 
 def _check_axis_value(ck, w, key, v, ids, job, read_roots, allow_outside) -> None:
@@ -524,8 +704,9 @@ def _check_axis_value(ck, w, key, v, ids, job, read_roots, allow_outside) -> Non
                     'use "camera" or "averted:<deg>" with deg between -90 and 90, e.g. gaze = ["camera", "averted:10"]')
         return
     if key == "audio_from":
-        if v != "self" and v not in ids:
-            ck.fail(w, f"audio_from '{v}' names no [[stimulus]] id", f"use \"self\" or one of {', '.join(sorted(ids))}")
+        if v not in AUDIO_OWN and v not in ids:
+            ck.fail(w, f"audio_from '{v}' names no [[stimulus]] id",
+                    f"use \"self\", \"congruent\" or one of {', '.join(sorted(ids))}")
         return
     if key == "noise" and v not in NOISES_FIXED:
         _resolve(ck, w, v, job.root, read_roots, allow_outside=allow_outside, must_exist="file")

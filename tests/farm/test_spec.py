@@ -123,7 +123,8 @@ def test_bad_job_cli_prints_one_line_and_writes_nothing(tmp_path, arctic, capsys
 
 def test_good_job_expands_the_product(tmp_path, arctic, farm):
     job = load_job(farm.make_job(tmp_path / "j", arctic, text=GOOD))
-    assert len(job.conditions) == 2 * 3 * 3 * 2 * 2
+    # b's "other:b" head is its own head and its audio_from "b" its own audio: merged (tests/farm/test_design.py)
+    assert len(job.conditions) == 3 * 3 * 2 * 2 + 2 * 3 * 2 * 1
     ids = [c.id for c in job.conditions]
     assert len(set(ids)) == len(ids)
     assert "a_head-other-b_snr-m5p5_off-m40_audio-b" in ids
@@ -137,7 +138,7 @@ SETTINGS = {"fps": 30, "scene": "studio", "width": 64, "height": 48, "spp": 4, "
             "speech_level_dbfs": -20, "audio_align": "start", "face_method": "paper-nn", "head_method": "context-mlp",
             "resources": {"GPU": 1}, "microsaccades": False}
 # Job fields no [job] key names: validate derives them
-DERIVED = {"path", "root", "display_spec", "display_files", "stimuli", "axes", "conditions"}
+DERIVED = {"path", "root", "display_spec", "display_files", "stimuli", "axes", "conditions", "design"}
 
 
 def _toml(v) -> str:

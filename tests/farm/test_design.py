@@ -1,0 +1,165 @@
+"""Designs: exclude tables, the "congruent" audio level, duplicate cells merged, the cell counts of
+``farm check``, stale stimuli of a removed condition, any spp the sampler renders, and the McGurk
+example (examples/mcgurk/) whose stimuli.csv reads as a PsychoPy conditions file."""
+
+import logging
+
+import pytest
+
+from render.errors import AvstimError
+from render.farm.spec import design_summary, load_job
+
+# two utterances (excerpts of one real recording) as "ba" and "ga"
+TWO = """\
+[job]
+out = "out"
+width = 32
+height = 24
+spp = 1
+face_method = "linear"
+head_method = "linear"
+
+[[stimulus]]
+id = "ba"
+audio = "speech.wav"
+
+[[stimulus]]
+id = "ga"
+audio = "speech.wav"
+start_s = 0.1
+
+[conditions]
+audio_from = AUDIO
+snr_db = [inf, 0]
+"""
+
+
+def _job(tmp_path, arctic, farm, audio_from='["self", "ba"]', extra=""):
+    return farm.make_job(tmp_path / "j", arctic, text=TWO.replace("AUDIO", audio_from) + extra)
+
+
+def _ids(job) -> list[str]:
+    return [c.id for c in job.conditions]
+
+
+def test_self_and_own_id_are_one_item_merged_with_a_note(tmp_path, arctic, farm, caplog):
+    """Issue 19 item 3: audio_from = ["self", "ba"] gave stimulus ba both audio-self and audio-ba, the same
+    item twice (identical audio).  Now the second is merged into the first, with a note that says how to
+    drop it explicitly; ga keeps its own audio and ba's."""
+    from render.farm import plan as planmod
+
+    with caplog.at_level(logging.WARNING, logger="render.farm.spec"):
+        job = load_job(_job(tmp_path, arctic, farm))
+    assert _ids(job) == ["ba_snr-inf_audio-self", "ba_snr-0_audio-self", "ga_snr-inf_audio-self",
+                         "ga_snr-inf_audio-ba", "ga_snr-0_audio-self", "ga_snr-0_audio-ba"]
+    assert [(d.id, k.id) for d, k, _ in job.design.merged] == [("ba_snr-inf_audio-ba", "ba_snr-inf_audio-self"),
+                                                               ("ba_snr-0_audio-ba", "ba_snr-0_audio-self")]
+    notes = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(notes) == 1, notes
+    assert "2 cell(s) of [conditions] are the same item" in notes[0]
+    assert 'exclude = [{stimulus = "ba", audio_from = "ba"}]' in notes[0]
+    assert [(c.audio_id, c.congruent) for c in job.conditions] == [
+        ("ba", True), ("ba", True), ("ga", True), ("ba", False), ("ga", True), ("ba", False)]
+    # the plan: no two stimuli of one video have the same audio (the duplicate had an identical sha256)
+    plan = planmod.build(job)
+    items = [(s.unit, s.audio_sha256) for s in plan.stimuli]
+    assert len(set(items)) == len(items) == 6
+    # the exclude table the note suggests gives the same design, without the note
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="render.farm.spec"):
+        job2 = load_job(_job(tmp_path / "x", arctic, farm, extra='exclude = [{stimulus = "ba", audio_from = "ba"}]\n'))
+    assert _ids(job2) == _ids(job) and job2.design.merged == [] and not caplog.records
+    assert job2.design.excluded == ["ba_snr-inf_audio-ba", "ba_snr-0_audio-ba"]
+
+
+def test_congruent_level_replaces_the_self_pairs(tmp_path, arctic, farm, caplog):
+    with caplog.at_level(logging.WARNING):
+        job = load_job(_job(tmp_path, arctic, farm, '["congruent", "ba", "ga"]'))
+    assert _ids(job) == ["ba_snr-inf_audio-congruent", "ba_snr-inf_audio-ga", "ba_snr-0_audio-congruent",
+                         "ba_snr-0_audio-ga", "ga_snr-inf_audio-congruent", "ga_snr-inf_audio-ba",
+                         "ga_snr-0_audio-congruent", "ga_snr-0_audio-ba"]
+    assert job.design.replaced == ["ba_snr-inf_audio-ba", "ba_snr-0_audio-ba", "ga_snr-inf_audio-ga",
+                                   "ga_snr-0_audio-ga"]
+    assert job.design.merged == [] and not caplog.records
+    assert [c.audio_id for c in job.conditions] == ["ba", "ga", "ba", "ga", "ga", "ba", "ga", "ba"]
+    # without the congruent level the id levels give the same 2 x 2 (ba:ba is congruent, not a duplicate)
+    plain = load_job(_job(tmp_path / "p", arctic, farm, '["ba", "ga"]'))
+    assert len(plain.conditions) == 8 and plain.design.merged == []
+    assert sum(c.congruent for c in plain.conditions) == 4
+
+
+def test_exclude_tables_drop_the_cells_they_name(tmp_path, arctic, farm):
+    extra = 'exclude = [{audio_from = "congruent", snr_db = 0}, {stimulus = "ga", audio_from = ["ba", "ga"]}]\n'
+    job = load_job(_job(tmp_path, arctic, farm, '["congruent", "ba", "ga"]', extra))
+    assert _ids(job) == ["ba_snr-inf_audio-congruent", "ba_snr-inf_audio-ga", "ba_snr-0_audio-ga",
+                         "ga_snr-inf_audio-congruent"]
+    # the same as an array of tables
+    text = (TWO.replace("AUDIO", '["congruent", "ba", "ga"]') + '\n[[conditions.exclude]]\naudio_from = "congruent"\n'
+            'snr_db = 0\n\n[[conditions.exclude]]\nstimulus = "ga"\naudio_from = ["ba", "ga"]\n')
+    job2 = load_job(farm.make_job(tmp_path / "t", arctic, text=text))
+    assert _ids(job2) == _ids(job)
+    assert design_summary(job) == [
+        'design: 12 cells in the product, 6 excluded, 2 replaced by audio_from "congruent", 0 merged as '
+        "duplicates: 4 stimuli",
+        "  stimulus: ba 3, ga 1", "  audio_from: congruent 2, ba 0, ga 2", "  snr_db: inf 3, 0 1",
+        "  audio heard: congruent (own) 2, dubbed 2"]
+
+
+def test_own_head_as_other_and_noise_without_noise_are_duplicates(tmp_path, arctic, farm, caplog):
+    text = TWO.replace('audio_from = AUDIO\n', 'head = ["from_f0", "other:ba", "none"]\n'
+                       'noise = ["white", "speech-shaped"]\n')
+    with caplog.at_level(logging.WARNING, logger="render.farm.spec"):
+        job = load_job(farm.make_job(tmp_path / "j", arctic, text=text))
+    # ba: other:ba is its own head (= from_f0); at inf dB the noise kind changes nothing
+    ba = [c.id for c in job.conditions if c.stimulus == "ba"]
+    assert ba == ["ba_head-from-f0_snr-inf_noise-white", "ba_head-from-f0_snr-0_noise-white",
+                  "ba_head-from-f0_snr-0_noise-speech-shaped", "ba_head-none_snr-inf_noise-white",
+                  "ba_head-none_snr-0_noise-white", "ba_head-none_snr-0_noise-speech-shaped"]
+    assert len(job.conditions) == 6 + 9 and len(job.design.merged) == 6 + 3
+    why = dict((d.id, w) for d, _, w in job.design.merged)
+    assert "own head motion" in why["ba_head-other-ba_snr-0_noise-white"]
+    assert "no noise at snr_db = inf" in why["ga_head-none_snr-inf_noise-speech-shaped"]
+    msg = caplog.records[0].getMessage()
+    assert '{snr_db = inf, noise = "speech-shaped"}' in msg and '{stimulus = "ba", head = "other:ba"}' in msg
+
+
+# (case, the [conditions] exclude line, what the one-line error must say)
+BAD_EXCLUDE = [
+    ("not a list", 'exclude = {audio_from = "self"}', r"\[conditions\] exclude: .* is not a list of tables"),
+    ("empty table", "exclude = [{}]", r"table #1 is empty .*name the levels"),
+    ("unknown key", 'exclude = [{audio = "self"}]',
+     r"table #1: 'audio' is neither 'stimulus' nor an axis of \[conditions\]; did you mean 'audio_from'"),
+    ("axis the job does not vary", 'exclude = [{snr_db = 0}, {gaze = "camera"}]',
+     r"table #2: 'gaze' is neither 'stimulus' nor an axis.*use one of stimulus, audio_from, snr_db"),
+    ("value not a level", "exclude = [{snr_db = 6}]",
+     r"table #1: snr_db = 6 is not a level of \[conditions\] snr_db \(inf, 0\); use one of those"),
+    ("unknown stimulus", 'exclude = [{stimulus = ["ba", "da"]}]',
+     r'table #1: stimulus = "da" is not a level of the \[\[stimulus\]\] ids \("ba", "ga"\)'),
+    ("everything excluded", "exclude = [{snr_db = [inf, 0]}]",
+     r"the exclude tables remove all 8 cells of the design; exclude fewer"),
+]
+
+
+@pytest.mark.parametrize("case,line,match", BAD_EXCLUDE, ids=[b[0] for b in BAD_EXCLUDE])
+def test_bad_exclude_tables(tmp_path, arctic, farm, case, line, match):
+    job = _job(tmp_path, arctic, farm, '["self", "ga"]', line + "\n")
+    with pytest.raises(AvstimError, match=match) as exc:
+        load_job(job)
+    msg = str(exc.value)
+    assert "\n" not in msg and ";" in msg
+    lineno = job.read_text().splitlines().index(line) + 1
+    assert msg.startswith(f"{job.resolve()}:{lineno}: "), msg
+
+
+def test_farm_check_prints_the_cell_counts(tmp_path, arctic, farm, capsys):
+    from render.cli import main
+
+    job = _job(tmp_path, arctic, farm, '["self", "ba"]', 'exclude = [{stimulus = "ga", snr_db = 0}]\n')
+    assert main(["farm", "check", "--quick", str(job)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[1:6] == ['design: 8 cells in the product, 2 excluded, 0 replaced by audio_from "congruent", '
+                        "2 merged as duplicates: 4 stimuli",
+                        "  stimulus: ba 2, ga 2", "  audio_from: self 3, ba 1", "  snr_db: inf 3, 0 1",
+                        "  audio heard: congruent (own) 3, dubbed 1"]
+    assert "  merged: ba_snr-inf_audio-ba = ba_snr-inf_audio-self (audio_from \"ba\" and \"self\" are both ba's " \
+           "own audio)" in out
