@@ -79,6 +79,7 @@ class StimPlan:
     video_words: list = field(default_factory=list)
     gain_db: float = 0.0
     audio_sha256: str = ""
+    audio_id: str = ""  # the [[stimulus]] whose audio is heard (its own unless dubbed)
 
 
 @dataclass
@@ -313,6 +314,25 @@ def build(job: Job, *, face=None) -> Plan:
                 stimuli=stims, materials=materials, denoise=denoise)
 
 
+def sources(job: Job, plan: Plan, s: StimPlan) -> dict:
+    """Where a stimulus's parts come from, for ``stimuli.csv``: ``audio_id`` (the [[stimulus]] whose
+    audio is heard), ``audio_file`` (its file, job-relative, or ``registry:NAME``), ``congruent``
+    (the video's own audio), ``face`` (the face model: a shipped name or a job-relative path) and
+    ``motion_source`` (the unit's face motion, as the sidecar's ``inputs.track``)."""
+    from scans.default_face import DEFAULT_FACE, makehuman_face_path
+
+    src = job.stimulus(s.audio_id or s.stimulus)
+    audio = src.audio_ref if src.audio_ref.startswith("registry:") else os.path.relpath(src.audio, job.root)
+    if job.face is None:
+        face = DEFAULT_FACE
+    elif Path(job.face) == makehuman_face_path():
+        face = "makehuman"
+    else:
+        face = os.path.relpath(job.face, job.root)
+    return {"audio_id": src.id, "audio_file": audio, "congruent": src.id == s.stimulus, "face": face,
+            "motion_source": plan.units[s.unit].motion_source}
+
+
 def unit_id(c, axes: dict) -> str:
     """``<stimulus>_head-<head>`` (+ ``_blinks-<b>``, ``_gaze-<g>`` when the job varies them): the frames of a
     stimulus depend on its utterance, head motion and eye conditions only."""
@@ -387,6 +407,7 @@ def _stimulus_audio(job: Job, c, u: _Utterance, utts: dict, uid: str) -> StimPla
         err.limit_dbfs = getattr(exc, "limit_dbfs", None)
         raise err from None
     s = StimPlan(id=c.id, condition=c.values(), stimulus=c.stimulus, unit=uid, audio=speech, sample_rate=sr,
-                 n_frames=u.n_frames, words=cond.spoken(words), video_words=cond.spoken(u.words), gain_db=gain)
+                 n_frames=u.n_frames, words=cond.spoken(words), video_words=cond.spoken(u.words), gain_db=gain,
+                 audio_id=c.audio_id)
     s.audio_sha256 = sha256_bytes(speech, sr)
     return s

@@ -536,14 +536,17 @@ def _words(words) -> list[dict]:
 
 
 def write_stimulus_list(job, plan, done: dict) -> None:
-    """``stimuli.csv`` (one row per stimulus, PsychoPy conditions file) and ``stimuli.json``."""
+    """``stimuli.csv`` (one row per stimulus of the design, PsychoPy conditions file: stale files of removed
+    conditions are never listed) and ``stimuli.json``; each row names the audio heard and the face and motion
+    (:func:`render.farm.plan.sources`)."""
     rows = []
     for s in plan.stimuli:
         rec = done[s.id]
         duration = len(s.audio) / s.sample_rate
         row = {"file": rec["path"], "id": s.id, "stimulus": s.stimulus, **_jsonable(s.condition),
-               "audio_align": job.audio_align, "duration_s": round(duration, 6), "frame_count": s.n_frames,
-               "fps": job.fps, "mix_gain_db": round(s.gain_db, 6), "sha256": rec["sha256"], "words": _words(s.words)}
+               **planmod.sources(job, plan, s), "audio_align": job.audio_align, "duration_s": round(duration, 6),
+               "frame_count": s.n_frames, "fps": job.fps, "mix_gain_db": round(s.gain_db, 6), "sha256": rec["sha256"],
+               "words": _words(s.words)}
         rows.append(row)
     n_words = max((len(r["words"]) for r in rows), default=0)
     fields = [k for k in rows[0] if k != "words"] + ["n_words"]
