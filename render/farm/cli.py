@@ -55,6 +55,12 @@ def cmd_check(args) -> int:
           f"{len(units)} videos to render; output {job.out}")
     for line in design_summary(job):
         print(line)
+    stale = planmod.stale_stimuli(job)
+    if stale:
+        print(f"stale: {len(stale)} file(s) in {job.out / 'stimuli'} belong to no stimulus of this design "
+              "(not in stimuli.csv; left in place):")
+        for name in stale:
+            print(f"  {name}")
     print("stimuli:")
     for c in job.conditions:
         print(f"  {c.id}")

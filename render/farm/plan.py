@@ -310,6 +310,11 @@ def build(job: Job, *, face=None) -> Plan:
     from render.frames import face_materials
 
     materials = face_materials(face_model, base_dir=Path(face_path).parent)[1]
+    stale = stale_stimuli(job)
+    if stale:
+        log.warning("%s: %d file(s) in %s belong to no stimulus of this design (a removed condition or stimulus?): "
+                    "%s; they are not listed in stimuli.csv and are left in place: move or delete them", job.path,
+                    len(stale), job.out / "stimuli", ", ".join(stale[:6]) + (", ..." if len(stale) > 6 else ""))
     return Plan(job=job, spec=spec, face_path=face_path, face_sha256=face_sha, white=white, units=units,
                 stimuli=stims, materials=materials, denoise=denoise)
 
@@ -331,6 +336,22 @@ def sources(job: Job, plan: Plan, s: StimPlan) -> dict:
         face = os.path.relpath(job.face, job.root)
     return {"audio_id": src.id, "audio_file": audio, "congruent": src.id == s.stimulus, "face": face,
             "motion_source": plan.units[s.unit].motion_source}
+
+
+def stale_stimuli(job: Job) -> list[str]:
+    """Names of the files in ``out/stimuli/`` that belong to no stimulus of the job's design (the video,
+    sidecar and mouth table of each of ``job.conditions``): left by a removed condition or stimulus, or
+    another video preset.  ``farm check`` and ``farm run`` list them; they are never in ``stimuli.csv``,
+    and never deleted (they are the user's files)."""
+    from render.mouth import table_name
+    from render.video import PRESETS
+
+    folder = job.out / "stimuli"
+    if not folder.is_dir():
+        return []
+    ext = PRESETS[job.video_preset].container
+    keep = {name for c in job.conditions for name in (f"{c.id}.{ext}", f"{c.id}.json", table_name(c.id))}
+    return sorted(p.name for p in folder.iterdir() if p.name not in keep and not p.name.startswith(".tmp-"))
 
 
 def unit_id(c, axes: dict) -> str:

@@ -163,3 +163,27 @@ def test_farm_check_prints_the_cell_counts(tmp_path, arctic, farm, capsys):
                         "  audio heard: congruent (own) 3, dubbed 1"]
     assert "  merged: ba_snr-inf_audio-ba = ba_snr-inf_audio-self (audio_from \"ba\" and \"self\" are both ba's " \
            "own audio)" in out
+
+
+def test_stale_stimuli_of_a_removed_condition_are_listed_and_kept(tmp_path, arctic, farm, capsys, caplog):
+    from render.cli import main
+    from render.farm import plan as planmod
+
+    job = _job(tmp_path, arctic, farm, '["self", "ga"]')
+    stim = job.parent / "out" / "stimuli"
+    stim.mkdir(parents=True)
+    old = ["ba_snr-6_audio-self.mp4", "ba_snr-6_audio-self.json", "ba_snr-6_audio-self_mouth.csv",
+           "ga_snr-inf_audio-self.mkv"]  # a removed SNR level; another video preset's video
+    current = ["ba_snr-0_audio-ga.mp4", "ba_snr-0_audio-ga.json", "ba_snr-0_audio-ga_mouth.csv", ".tmp-x.mp4"]
+    for name in old + current:
+        (stim / name).write_bytes(b"x")
+    assert planmod.stale_stimuli(load_job(job)) == sorted(old)
+    assert main(["farm", "check", "--quick", str(job)]) == 0
+    out = capsys.readouterr().out
+    assert f"stale: 4 file(s) in {stim.resolve()} belong to no stimulus of this design" in out
+    assert all(f"\n  {name}\n" in out for name in old) and "ba_snr-0_audio-ga.mp4" not in out.split("stimuli:")[0]
+    with caplog.at_level(logging.WARNING, logger="render.farm.plan"):
+        planmod.build(load_job(job))  # what 'farm run' does first
+    assert any("4 file(s) in" in r.getMessage() and "not listed in stimuli.csv and are left in place"
+               in r.getMessage() for r in caplog.records)
+    assert sorted(p.name for p in stim.iterdir()) == sorted(old + current)  # nothing deleted
