@@ -258,6 +258,7 @@ def build(job: Job, *, face=None) -> Plan:
 
     spec = presets.get(job.scene, width=job.width, height=job.height, spp=job.spp, fps=job.fps,
                        denoise=job.denoise)
+    spec = rendered_spp(spec)
     if job.face is None:
         from scans.default_face import default_face_path, load_default_face
 
@@ -336,6 +337,22 @@ def sources(job: Job, plan: Plan, s: StimPlan) -> dict:
         face = os.path.relpath(job.face, job.root)
     return {"audio_id": src.id, "audio_file": audio, "congruent": src.id == s.stimulus, "face": face,
             "motion_source": plan.units[s.unit].motion_source}
+
+
+def rendered_spp(spec: dict) -> dict:
+    """``spec`` with the spp its sampler renders: Mitsuba's samplers round some counts up to their grid
+    (multijitter a x b: 5 -> 6; stratified a^2; ldsampler 2^k).  Asked of the sampler itself, as
+    :class:`render.frames.FaceRenderer` does for ``avstim render``, with the same warning, so the
+    inputs hash, the denoiser's guide spp and the sidecars record what is rendered."""
+    from render import backend
+
+    mi = backend.mitsuba("rgb")
+    n = int(mi.load_dict({"type": spec["sampler"], "sample_count": int(spec["spp"])}).sample_count())
+    if n == int(spec["spp"]):
+        return spec
+    log.warning("spp %d: the %s sampler renders %d samples per pixel (its sample grid); recording %d",
+                int(spec["spp"]), spec["sampler"], n, n)
+    return dict(spec, spp=n)
 
 
 def stale_stimuli(job: Job) -> list[str]:

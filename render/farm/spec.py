@@ -84,7 +84,7 @@ _JOB_KEYS = {
     "scene": _setting(lambda v: isinstance(v, str), "a scene preset name", 'scene = "perception"'),
     "width": _setting(_is_even, "an even positive integer", "width = 64"),
     "height": _setting(_is_even, "an even positive integer", "height = 48"),
-    "spp": _setting(lambda v: _is_int(v) and v >= 1, "a positive integer (a square: 1, 4, 9, 16, ...)", "spp = 4"),
+    "spp": _setting(lambda v: _is_int(v) and v >= 1, "a positive integer", "spp = 4"),
     "denoise": _setting(lambda v: isinstance(v, str), '"oidn" or "off"', 'denoise = "off"'),
     "display": _setting(_is_path, "a display profile string", 'display = "srgb"'),
     "video_preset": _setting(lambda v: isinstance(v, str), "a video preset name", 'video_preset = "playback"'),
@@ -828,9 +828,6 @@ def _check_names(ck, job: Job) -> None:
         v = getattr(job, key)
         if v is not None and v not in valid:
             ck.fail(("job", key), f"unknown estimator '{v}'", f"use one of {', '.join(valid)}")
-    if job.spp is not None and math.isqrt(job.spp) ** 2 != job.spp:
-        ck.fail(("job", "spp"), f"{job.spp} is not a square (the preset's grid samplers would round it up)",
-                f"use {math.isqrt(job.spp) ** 2 or 1} or {(math.isqrt(job.spp) + 1) ** 2}")
 
 
 def _grid_alignment(track: Path | None) -> Path | None:

@@ -187,3 +187,28 @@ def test_stale_stimuli_of_a_removed_condition_are_listed_and_kept(tmp_path, arct
     assert any("4 file(s) in" in r.getMessage() and "not listed in stimuli.csv and are left in place"
                in r.getMessage() for r in caplog.records)
     assert sorted(p.name for p in stim.iterdir()) == sorted(old + current)  # nothing deleted
+
+
+def test_farm_takes_any_spp_as_render_does(tmp_path, arctic, farm, face, caplog):
+    """spp = 5 was refused by the farm while 'avstim render --spp 5' rendered 6 (the multijitter grid) with a
+    warning; the farm now plans the spp the sampler renders, with the same warning, and records it."""
+    from render.farm import plan as planmod
+    from render.frames import FaceRenderer
+    from scenes import presets
+
+    one = farm.make_job(tmp_path / "a", arctic, text=TWO.replace("spp = 1", "spp = 5").replace(
+        "audio_from = AUDIO\nsnr_db = [inf, 0]\n", ""))
+    with caplog.at_level(logging.WARNING):
+        plan5 = planmod.build(load_job(one))
+    farm_msgs = [r.getMessage() for r in caplog.records if r.name == "render.farm.plan"]
+    assert plan5.spec["spp"] == 6 and plan5.denoise["spp"] == 6
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        renderer = FaceRenderer(face, presets.get("perception", width=32, height=24, spp=5))
+    assert renderer.spec["spp"] == 6
+    render_msgs = [r.getMessage() for r in caplog.records if r.name == "render.frames"]
+    assert farm_msgs == render_msgs == ["spp 5: the multijitter sampler renders 6 samples per pixel (its sample "
+                                        "grid); recording 6"]
+    six = farm.make_job(tmp_path / "b", arctic, text=one.read_text().replace("spp = 5", "spp = 6"))
+    plan6 = planmod.build(load_job(six))
+    assert [u.inputs_sha256 for u in plan5.units.values()] == [u.inputs_sha256 for u in plan6.units.values()]

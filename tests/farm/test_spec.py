@@ -55,7 +55,6 @@ BAD = [
     ("toml syntax", ("spp = 1", "spp = = 1"), "spp = = 1", r"TOML syntax error"),
     ("measured head without track", ('"other:b"]', '"measured"]'), "head =", r"no measured motion"),
     ("odd width", ("width = 32", "width = 33"), "width = 33", r"even positive integer"),
-    ("non-square spp", ("spp = 1", "spp = 2"), "spp = 2", r"not a square.*use 1 or 4"),
     ("unknown denoiser", ("spp = 1", 'spp = 1\ndenoise = "nlm"'), 'denoise = "nlm"',
      r"\[job\] denoise.*unknown denoiser 'nlm'.*use one of oidn, off"),
     ("speech level above full scale", ("spp = 1", "spp = 1\nspeech_level_dbfs = 6"), "speech_level_dbfs = 6",
