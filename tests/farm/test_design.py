@@ -2,12 +2,21 @@
 ``farm check``, stale stimuli of a removed condition, any spp the sampler renders, and the McGurk
 example (examples/mcgurk/) whose stimuli.csv reads as a PsychoPy conditions file."""
 
+import ast
+import csv
+import json
+import keyword
 import logging
+import re
+from pathlib import Path
 
 import pytest
 
 from render.errors import AvstimError
 from render.farm.spec import design_summary, load_job
+
+REPO = Path(__file__).resolve().parents[2]
+MCGURK = REPO / "examples" / "mcgurk" / "job.toml"
 
 # two utterances (excerpts of one real recording) as "ba" and "ga"
 TWO = """\
@@ -212,3 +221,94 @@ def test_farm_takes_any_spp_as_render_does(tmp_path, arctic, farm, face, caplog)
     six = farm.make_job(tmp_path / "b", arctic, text=one.read_text().replace("spp = 5", "spp = 6"))
     plan6 = planmod.build(load_job(six))
     assert [u.inputs_sha256 for u in plan5.units.values()] == [u.inputs_sha256 for u in plan6.units.values()]
+
+
+# ------------------------------------------------------------------ the McGurk example
+_NAME = re.compile(r"^[A-Za-z_]\w*$", re.ASCII)
+
+
+def read_conditions_like_psychopy(path: Path) -> tuple[list[dict], list[str]]:
+    """A .csv read by the rules of PsychoPy's ``data.importConditions`` (psychopy is not installed here):
+    the first row names the parameters, none empty, each a valid variable name (not starting with a
+    digit, no punctuation or spaces: no ``\\W``; Python keywords are refused too, being no usable name),
+    none twice; every row as long as the header.  Cells: text that reads as a number (``,`` as ``.``)
+    is a float, ``[...]`` is evaluated, ``True`` / ``False`` are booleans (as pandas reads them), an
+    empty cell is None."""
+    with open(path, newline="", encoding="utf-8-sig") as f:
+        rows = list(csv.reader(f))
+    names = rows[0]
+    problems = [f"empty parameter name in column {k + 1}" for k, n in enumerate(names) if not n]
+    problems += [f"bad parameter name {n!r}" for n in names if n and (not _NAME.match(n) or keyword.iskeyword(n))]
+    problems += [f"parameter {n!r} twice" for n in sorted(set(names)) if names.count(n) > 1]
+    problems += [f"row {k + 2} has {len(r)} cells for {len(names)} names" for k, r in enumerate(rows[1:])
+                 if len(r) != len(names)]
+    assert problems == [], problems
+
+    def value(cell: str):
+        if cell == "":
+            return None  # pandas: NaN, which importConditions gives as None
+        if cell in ("True", "False"):
+            return cell == "True"
+        if cell.startswith("[") and cell.endswith("]"):
+            return ast.literal_eval(cell)
+        try:
+            return float(cell.replace(",", "."))
+        except ValueError:
+            return cell
+
+    return [{n: value(c) for n, c in zip(names, r)} for r in rows[1:]], names
+
+
+@pytest.fixture(scope="module")
+def mcgurk(grid_dir):
+    return load_job(MCGURK)
+
+
+def test_mcgurk_example_has_no_duplicate_items(mcgurk, capsys):
+    from render.cli import main
+    from render.farm import plan as planmod
+
+    job = mcgurk
+    assert len(job.conditions) == 16 and job.design.merged == [] and len(job.design.replaced) == 8
+    cells = {(c.stimulus, c.congruent, c.snr_db, c.head) for c in job.conditions}
+    assert cells == {(s, k, snr, h) for s in ("b", "v") for k in (True, False) for snr in (float("inf"), 0.0)
+                     for h in ("measured", "none")}  # congruent / incongruent x 2 SNRs x head on / off
+    assert {(c.stimulus, c.audio_id) for c in job.conditions} == {("b", "b"), ("b", "v"), ("v", "v"), ("v", "b")}
+    plan = planmod.build(job)  # what 'farm check' does: the measured tracks read, the audio dubbed and mixed
+    items = [(s.unit, s.audio_sha256) for s in plan.stimuli]
+    assert len(set(items)) == len(items) == 16 and len(plan.units) == 4
+    assert main(["farm", "check", "--quick", str(MCGURK)]) == 0
+    out = capsys.readouterr().out
+    assert 'design: 24 cells in the product, 0 excluded, 8 replaced by audio_from "congruent", 0 merged' in out
+    assert "  audio heard: congruent (own) 8, dubbed 8" in out
+
+
+def test_mcgurk_stimuli_csv_reads_as_psychopy_conditions(tmp_path, grid_dir, cluster_client):
+    """Two stimuli of the example rendered (32 x 24, spp 5 = 6 as rendered, no denoiser): video b with its own
+    audio and with v's.  stimuli.csv follows importConditions' rules and names the audio heard; a stale
+    video of a removed condition stays in stimuli/, unlisted."""
+    from render.farm.runner import run_job
+
+    root = tmp_path / "mcgurk"
+    root.mkdir()
+    text = MCGURK.read_text().replace("../../../shared/data", str(grid_dir.parent))
+    text = re.sub(r"width = 64.*\nheight = 48\nspp = 4", 'width = 32\nheight = 24\nspp = 5\ndenoise = "off"', text)
+    text += '\nexclude = [{head = "measured"}, {snr_db = 0}, {stimulus = "v"}]\n'
+    (root / "job.toml").write_text(text)
+    (root / "out" / "stimuli").mkdir(parents=True)
+    (root / "out" / "stimuli" / "b_head-none_snr-m6_audio-v.mp4").write_bytes(b"an old stimulus")
+    summary = run_job(root / "job.toml", client=cluster_client)
+    assert summary["failed"] == 0 and summary["stimuli"] == 2
+    rows, names = read_conditions_like_psychopy(root / "out" / "stimuli.csv")
+    assert {"audio_id", "audio_file", "congruent", "face", "motion_source"} <= set(names)
+    by_id = {r["id"]: r for r in rows}
+    assert sorted(by_id) == ["b_head-none_snr-inf_audio-congruent", "b_head-none_snr-inf_audio-v"]
+    own, dub = by_id["b_head-none_snr-inf_audio-congruent"], by_id["b_head-none_snr-inf_audio-v"]
+    assert (own["audio_id"], own["congruent"], dub["audio_id"], dub["congruent"]) == ("b", True, "v", False)
+    assert own["audio_file"].endswith("grid_s1/pbib6n.flac") and dub["audio_file"].endswith("grid_s1/pbiv1a.flac")
+    assert own["motion_source"] == dub["motion_source"] and "pbib6n.npz" in own["motion_source"]
+    assert own["face"] == "lee-perry-smith" and own["head"] == "none" and own["snr_db"] == float("inf")
+    assert (root / "out" / "stimuli" / "b_head-none_snr-m6_audio-v.mp4").read_bytes() == b"an old stimulus"
+    side = json.loads((root / "out" / dub["file"]).with_suffix(".json").read_text())
+    assert side["inputs"]["scene"]["spp"] == 6  # the spp as rendered
+    assert side["job"]["conditions"]["audio_from"] == "v"
