@@ -79,6 +79,7 @@ class StimPlan:
     video_words: list = field(default_factory=list)
     gain_db: float = 0.0
     audio_sha256: str = ""
+    audio_id: str = ""  # the [[stimulus]] whose audio is heard (its own unless dubbed)
 
 
 @dataclass
@@ -257,6 +258,7 @@ def build(job: Job, *, face=None) -> Plan:
 
     spec = presets.get(job.scene, width=job.width, height=job.height, spp=job.spp, fps=job.fps,
                        denoise=job.denoise)
+    spec = rendered_spp(spec)
     if job.face is None:
         from scans.default_face import default_face_path, load_default_face
 
@@ -309,8 +311,64 @@ def build(job: Job, *, face=None) -> Plan:
     from render.frames import face_materials
 
     materials = face_materials(face_model, base_dir=Path(face_path).parent)[1]
+    stale = stale_stimuli(job)
+    if stale:
+        log.warning("%s: %d file(s) in %s belong to no stimulus of this design (a removed condition or stimulus?): "
+                    "%s; they are not listed in stimuli.csv and are left in place: move or delete them", job.path,
+                    len(stale), job.out / "stimuli", ", ".join(stale[:6]) + (", ..." if len(stale) > 6 else ""))
     return Plan(job=job, spec=spec, face_path=face_path, face_sha256=face_sha, white=white, units=units,
                 stimuli=stims, materials=materials, denoise=denoise)
+
+
+def sources(job: Job, plan: Plan, s: StimPlan) -> dict:
+    """Where a stimulus's parts come from, for ``stimuli.csv``: ``audio_id`` (the [[stimulus]] whose
+    audio is heard), ``audio_file`` (its file, job-relative, or ``registry:NAME``), ``congruent``
+    (the video's own audio), ``face`` (the face model: a shipped name or a job-relative path) and
+    ``motion_source`` (the unit's face motion, as the sidecar's ``inputs.track``)."""
+    from scans.default_face import DEFAULT_FACE, makehuman_face_path
+
+    src = job.stimulus(s.audio_id or s.stimulus)
+    audio = src.audio_ref if src.audio_ref.startswith("registry:") else os.path.relpath(src.audio, job.root)
+    if job.face is None:
+        face = DEFAULT_FACE
+    elif Path(job.face) == makehuman_face_path():
+        face = "makehuman"
+    else:
+        face = os.path.relpath(job.face, job.root)
+    return {"audio_id": src.id, "audio_file": audio, "congruent": src.id == s.stimulus, "face": face,
+            "motion_source": plan.units[s.unit].motion_source}
+
+
+def rendered_spp(spec: dict) -> dict:
+    """``spec`` with the spp its sampler renders: Mitsuba's samplers round some counts up to their grid
+    (multijitter a x b: 5 -> 6; stratified a^2; ldsampler 2^k).  Asked of the sampler itself, as
+    :class:`render.frames.FaceRenderer` does for ``avstim render``, with the same warning, so the
+    inputs hash, the denoiser's guide spp and the sidecars record what is rendered."""
+    from render import backend
+
+    mi = backend.mitsuba("rgb")
+    n = int(mi.load_dict({"type": spec["sampler"], "sample_count": int(spec["spp"])}).sample_count())
+    if n == int(spec["spp"]):
+        return spec
+    log.warning("spp %d: the %s sampler renders %d samples per pixel (its sample grid); recording %d",
+                int(spec["spp"]), spec["sampler"], n, n)
+    return dict(spec, spp=n)
+
+
+def stale_stimuli(job: Job) -> list[str]:
+    """Names of the files in ``out/stimuli/`` that belong to no stimulus of the job's design (the video,
+    sidecar and mouth table of each of ``job.conditions``): left by a removed condition or stimulus, or
+    another video preset.  ``farm check`` and ``farm run`` list them; they are never in ``stimuli.csv``,
+    and never deleted (they are the user's files)."""
+    from render.mouth import table_name
+    from render.video import PRESETS
+
+    folder = job.out / "stimuli"
+    if not folder.is_dir():
+        return []
+    ext = PRESETS[job.video_preset].container
+    keep = {name for c in job.conditions for name in (f"{c.id}.{ext}", f"{c.id}.json", table_name(c.id))}
+    return sorted(p.name for p in folder.iterdir() if p.name not in keep and not p.name.startswith(".tmp-"))
 
 
 def unit_id(c, axes: dict) -> str:
@@ -353,10 +411,10 @@ def _face_sha256(face_model, face_path) -> str:
 def _stimulus_audio(job: Job, c, u: _Utterance, utts: dict, uid: str) -> StimPlan:
     n, sr = len(u.audio), u.sr
     duration = n / sr
-    if c.audio_from in ("self", c.stimulus):
+    if c.congruent:
         speech, words = u.audio.copy(), list(u.words)
     else:
-        d = utts[c.audio_from]
+        d = utts[c.audio_id]
         src = d.audio
         if d.sr != sr:
             from estimation.audio import resample
@@ -387,6 +445,7 @@ def _stimulus_audio(job: Job, c, u: _Utterance, utts: dict, uid: str) -> StimPla
         err.limit_dbfs = getattr(exc, "limit_dbfs", None)
         raise err from None
     s = StimPlan(id=c.id, condition=c.values(), stimulus=c.stimulus, unit=uid, audio=speech, sample_rate=sr,
-                 n_frames=u.n_frames, words=cond.spoken(words), video_words=cond.spoken(u.words), gain_db=gain)
+                 n_frames=u.n_frames, words=cond.spoken(words), video_words=cond.spoken(u.words), gain_db=gain,
+                 audio_id=c.audio_id)
     s.audio_sha256 = sha256_bytes(speech, sr)
     return s

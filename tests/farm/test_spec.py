@@ -55,7 +55,6 @@ BAD = [
     ("toml syntax", ("spp = 1", "spp = = 1"), "spp = = 1", r"TOML syntax error"),
     ("measured head without track", ('"other:b"]', '"measured"]'), "head =", r"no measured motion"),
     ("odd width", ("width = 32", "width = 33"), "width = 33", r"even positive integer"),
-    ("non-square spp", ("spp = 1", "spp = 2"), "spp = 2", r"not a square.*use 1 or 4"),
     ("unknown denoiser", ("spp = 1", 'spp = 1\ndenoise = "nlm"'), 'denoise = "nlm"',
      r"\[job\] denoise.*unknown denoiser 'nlm'.*use one of oidn, off"),
     ("speech level above full scale", ("spp = 1", "spp = 1\nspeech_level_dbfs = 6"), "speech_level_dbfs = 6",
@@ -123,7 +122,8 @@ def test_bad_job_cli_prints_one_line_and_writes_nothing(tmp_path, arctic, capsys
 
 def test_good_job_expands_the_product(tmp_path, arctic, farm):
     job = load_job(farm.make_job(tmp_path / "j", arctic, text=GOOD))
-    assert len(job.conditions) == 2 * 3 * 3 * 2 * 2
+    # b's "other:b" head is its own head and its audio_from "b" its own audio: merged (tests/farm/test_design.py)
+    assert len(job.conditions) == 3 * 3 * 2 * 2 + 2 * 3 * 2 * 1
     ids = [c.id for c in job.conditions]
     assert len(set(ids)) == len(ids)
     assert "a_head-other-b_snr-m5p5_off-m40_audio-b" in ids
@@ -137,7 +137,7 @@ SETTINGS = {"fps": 30, "scene": "studio", "width": 64, "height": 48, "spp": 4, "
             "speech_level_dbfs": -20, "audio_align": "start", "face_method": "paper-nn", "head_method": "context-mlp",
             "resources": {"GPU": 1}, "microsaccades": False}
 # Job fields no [job] key names: validate derives them
-DERIVED = {"path", "root", "display_spec", "display_files", "stimuli", "axes", "conditions"}
+DERIVED = {"path", "root", "display_spec", "display_files", "stimuli", "axes", "conditions", "design"}
 
 
 def _toml(v) -> str:
