@@ -15,6 +15,7 @@ import sys
 import threading
 from pathlib import Path
 
+from estimation.cliargs import fps_arg
 from render.errors import AvstimError
 
 log = logging.getLogger("avstim")
@@ -292,7 +293,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--audio", help="speech file (default: CMU ARCTIC arctic_a0007.wav from the registry)")
     d.add_argument("--size", type=_size, default=(320, 240), help="WxH (default 320x240)")
     d.add_argument("--spp", type=int, default=16, help="samples per pixel (default 16)")
-    d.add_argument("--fps", type=float, default=25.0, help="video frame rate (default 25)")
+    d.add_argument("--fps", type=fps_arg, default=25.0,
+                   help="video frame rate: a number or an exact fraction such as 30000/1001 (default 25)")
     d.add_argument("--scene", default="perception", help="scene preset: perception | studio (default perception)")
     d.add_argument("--face", help="a shipped face (lee-perry-smith (default), makehuman) or a face model .npz")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -320,7 +322,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--eye-seed", type=_nonneg_int, default=0, help="seed of the eye model (default 0)")
     r.add_argument("--size", type=_size, help="WxH (default: the scene preset's, 320x240)")
     r.add_argument("--spp", type=int, help="samples per pixel (default: the scene preset's, 16; calibration 64)")
-    r.add_argument("--fps", type=float, default=25.0, help="video frame rate (default 25)")
+    r.add_argument("--fps", type=fps_arg, default=25.0,
+                   help="video frame rate: a number or an exact fraction such as 30000/1001; a --track at another "
+                        "rate is resampled to it (default 25)")
     r.add_argument("--stem", help="output file stem (default: the audio's)")
     r.add_argument("--no-exr", action="store_true", help="skip the linear EXR frames")
     r.add_argument("--out", help="output folder (required for a stimulus)")

@@ -10,7 +10,8 @@ Keys
 format, inputs {audio, audio_sha256, track, face, scene, materials, display, bits, eyes (how the
 eye state was made: mode, model or track, seed, blinks)},
 inputs_sha256 (the hash in every EXR header), versions, variant, llvm, threads, spp,
-resolution, fps, frame_count, audio_sample_rate, audio_samples, video_preset, video, display
+resolution, fps, fps_rational (the exact rate: "25", "30000/1001"), frame_count, audio_sample_rate,
+audio_samples, video_preset, video, display
 (the profile as described), display_spec (what :func:`render.output.display_profile` parses),
 bits, video_bits, reference_white, frame_sha256 (every display frame), seeds, clipped_fraction_max,
 clipped_fraction_mean, seconds, outputs {name: sha256}, tables {name: {rows, columns}}, job.
@@ -23,13 +24,14 @@ import json
 import os
 from pathlib import Path
 
+from estimation.cliargs import fps_text
 from render.atomic import sha256_file, write_bytes
 from render.errors import AvstimError
 
 FORMAT = "avstim-stimulus/1"
 KEYS = ("format", "inputs", "inputs_sha256", "versions", "variant", "llvm", "threads", "spp", "resolution", "fps",
-        "frame_count", "audio_sample_rate", "audio_samples", "video_preset", "video", "display", "display_spec",
-        "bits", "video_bits", "reference_white", "frame_sha256", "seeds", "clipped_fraction_max",
+        "fps_rational", "frame_count", "audio_sample_rate", "audio_samples", "video_preset", "video", "display",
+        "display_spec", "bits", "video_bits", "reference_white", "frame_sha256", "seeds", "clipped_fraction_max",
         "clipped_fraction_mean", "seconds", "outputs", "tables", "job")
 INPUT_KEYS = ("audio", "audio_sha256", "track", "face", "scene", "materials", "display", "bits", "eyes", "denoise")
 
@@ -63,7 +65,7 @@ def build(*, inputs: dict, spec: dict, fps: float, audio_samples: int, audio_sam
         "llvm": llvm,
         "threads": threads if threads is not None else getattr(info, "threads", None),
         "spp": int(spec["spp"]), "resolution": [int(spec["width"]), int(spec["height"])], "fps": float(fps),
-        "frame_count": len(frame_sha256),
+        "fps_rational": fps_text(fps), "frame_count": len(frame_sha256),
         "audio_sample_rate": int(audio_sample_rate), "audio_samples": int(audio_samples),
         "video_preset": video_preset, "video": video, "display": profile.describe(), "display_spec": profile.spec(),
         "bits": int(bits), "video_bits": int(video_bits),

@@ -21,7 +21,7 @@ from render.atomic import check_output_file
 from render.atomic import write_text as _atomic_write_text
 from render.errors import AvstimError
 
-from ..cliargs import positive_fps
+from ..cliargs import fps_arg, positive_fps
 from .methods import DEFAULT_EMG_METHOD, EMG_METHODS
 from .pipeline import track_from_emg  # noqa: F401  (public: used by 'estimate run --emg')
 from .train import train_all_emg  # noqa: F401  (public: used by 'estimate train')
@@ -89,6 +89,6 @@ def add_commands(estimate_subparsers) -> None:
     r = estimate_subparsers.add_parser("run-emg", help="estimate a face track from an EMG recording")
     r.add_argument("--emg", required=True, help="EMG recording (.npz, .edf, .bdf, .c3d)")
     r.add_argument("--out", required=True, help="output track .npz")
-    r.add_argument("--fps", type=float, default=None, help="frame rate (default: the file's, else 25)")
+    r.add_argument("--fps", type=fps_arg, default=None, help="frame rate (default: the file's, else 25)")
     r.add_argument("--method", default=DEFAULT_EMG_METHOD, choices=EMG_METHODS, help="EMG estimator")
     r.set_defaults(func=cmd_run_emg)
