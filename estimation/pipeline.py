@@ -28,9 +28,12 @@ from .features import acoustic_features
 from .head import head_features
 from .models import load_closure_model, load_face_model, load_head_model, load_pca, pca_rest
 from .spectral import DEFAULT_MEL, log_mel_features
-from .track import FaceTrack
+from .cliargs import fps_fraction, fps_text
+from .track import FaceTrack, resample_frames
 
 log = logging.getLogger(__name__)
+
+MODEL_FPS = 25.0  # the models' frame rate when their PCA file does not say (its meta "fps": the training data's)
 
 
 def estimate_track(audio: np.ndarray, sample_rate: float, *, fps: float = 25.0, n_frames: int | None = None,
@@ -73,25 +76,37 @@ def estimate_track(audio: np.ndarray, sample_rate: float, *, fps: float = 25.0, 
     head = load_head_model(head_method, models_dir=models_dir)
     pca = load_pca(models_dir=models_dir)
     rate = float(pca.meta.get("sample_rate", 16000))
-    n_frames = _frame_count(audio, sample_rate, float(pca.meta.get("window_s", 0.04)), fps, n_frames)
+    window_s = float(pca.meta.get("window_s", 0.04))
+    n_frames = _frame_count(audio, sample_rate, window_s, fps, n_frames)
+    model_fps = float(pca.meta.get("fps", MODEL_FPS))
+    same_rate = fps_fraction(fps) == fps_fraction(model_fps)
+    n_model = n_frames if same_rate else _frame_count(audio, sample_rate, window_s, model_fps, None)
     src = source or "audio"
     audio = _audio_at_model_rate(audio, sample_rate, rate, src)
-    times = np.arange(n_frames) / fps
+    times = np.arange(n_model) / model_fps
     feats, f0 = _speech_features(audio, rate, times, pca.meta)
     pcs, mel = _face_method_pcs(face, face_method, audio, rate, times, feats)
     names = tuple(pca.meta.get("marker_names", [f"m{i}" for i in range(pca.mean_.shape[0])]))
     closer = load_closure_model(models_dir=models_dir, pca=pca) if closure else None
+    prob = (_closure_prob(closer, audio, rate, times, feats, mel, model_fps, rest=rest)
+            if closer is not None else None)
+    pose = head.sample(head_features(f0, feats[:, -1]), seed=int(head_seed), fps=model_fps)
+    if not same_rate:  # the models' frames -> the output's instants (docs/formats.md, "Frame rates")
+        pcs, pose = resample_frames(pcs, model_fps, fps, n_frames), resample_frames(pose, model_fps, fps, n_frames)
+        if prob is not None:
+            prob = np.clip(resample_frames(prob[:, None], model_fps, fps, n_frames)[:, 0], 0.0, 1.0)
     if closer is not None:
-        pcs = _close_lips(pcs, closer, audio, rate, times, feats, mel, pca, names, fps, rest=rest)
+        pcs = np.hstack([pcs, _closure_mode(pcs, prob, closer, pca, names)[:, None]])
     mean, basis = track_basis(pca, closer)
-    pose = head.sample(head_features(f0, feats[:, -1]), seed=int(head_seed), fps=fps)
     if not (np.all(np.isfinite(pcs)) and np.all(np.isfinite(pose))):  # defensive: should not happen
         raise AvstimError("estimate_track: the models produced NaN/inf; retrain them with 'avstim estimate train'")
     eye = _eye_state(eyes, audio, rate, pose, fps, eye_seed, scene)
+    desc = _track_source(src, face_method, head_method, head, head_seed, closer, eyes, rest)
+    if not same_rate:
+        desc += f"; estimated at {fps_text(model_fps)} fps, resampled to {fps_text(fps)} fps (pchip)"
     return FaceTrack(fps=float(fps), face_pcs=pcs, head_pose=pose, pca_mean=mean, pca_basis=basis,
-                     marker_names=names,
-                     source=_track_source(src, face_method, head_method, head, head_seed, closer, eyes, rest),
-                     rest=pca_rest(pca), eye_state=None if eye is None else eye.state,
+                     marker_names=names, source=desc, rest=pca_rest(pca),
+                     eye_state=None if eye is None else eye.state,
                      meta={"eyes": eye.meta} if eye is not None else {})
 
 
@@ -168,18 +183,27 @@ def _face_method_pcs(face, face_method: str, audio: np.ndarray, rate: float, tim
     return face.predict(face_inputs(kind, feats, mel)), mel
 
 
-def _close_lips(pcs: np.ndarray, closer, audio: np.ndarray, rate: float, times: np.ndarray, feats: np.ndarray,
-                mel: np.ndarray | None, pca, names: tuple, fps: float, *, rest: bool) -> np.ndarray:
-    """(T, K + 1) PCs with the closure mode where the closure head says the lips are closed (and,
-    with ``rest``, in the pauses: :func:`estimation.closure.rest_mask`)."""
+def _closure_prob(closer, audio: np.ndarray, rate: float, times: np.ndarray, feats: np.ndarray,
+                  mel: np.ndarray | None, fps: float, *, rest: bool) -> np.ndarray:
+    """(T,) the closure head's probability that the lips are closed at the model frames ``times``,
+    1 in the pauses with ``rest`` (:func:`estimation.closure.rest_mask`), as
+    :func:`estimation.train.apply_closure` takes it."""
     from .closure import rest_mask
-    from .train import apply_closure
 
     ckind = closer.meta.get("inputs", "mel+lsp")
     if "mel" in ckind and mel is None:
         mel = _log_mel(audio, rate, times, {})
-    mask = rest_mask(feats[:, -1], fps) if rest else None
-    return apply_closure(pcs, closer, face_inputs(ckind, feats, mel), pca, names, rest=mask)
+    prob = closer.predict(face_inputs(ckind, feats, mel))[:, 0]
+    return np.where(rest_mask(feats[:, -1], fps), 1.0, prob) if rest else prob
+
+
+def _closure_mode(pcs: np.ndarray, prob: np.ndarray, closer, pca, names: tuple) -> np.ndarray:
+    """(T,) closure-mode coefficient closing the lips of the PCs (T, K) where ``prob`` (T,) says so
+    (:func:`estimation.closure.close_lips`, the rule of :func:`estimation.train.apply_closure`)."""
+    from .closure import close_lips
+
+    return close_lips(pca.inverse_transform(pcs), prob, names, direction=np.asarray(closer.meta["direction"]),
+                      closed_gap_mm=float(closer.meta["closed_gap_mm"]))
 
 
 def _eye_state(eyes: str | None, audio: np.ndarray, rate: float, pose: np.ndarray, fps: float, eye_seed: int,

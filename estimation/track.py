@@ -25,6 +25,8 @@ import numpy as np
 from render.atomic import check_format, load_npz, save_npz
 from render.errors import AvstimError
 
+from .cliargs import fps_fraction, fps_text
+
 TRACK_FORMAT = "avstim-track/1"
 HEAD_POSE_NAMES = ("rx_deg", "ry_deg", "rz_deg", "tx_mm", "ty_mm", "tz_mm")
 EYE_STATE_NAMES = ("blink_l", "blink_r", "gaze_yaw_deg", "gaze_pitch_deg")  # = estimation.eyes.EYE_STATE_NAMES
@@ -134,10 +136,28 @@ class FaceTrack:
         """Marker positions (T, M, 3) mm reconstructed from the components."""
         return self.pca_mean[None] + np.einsum("tk,kmc->tmc", self.face_pcs, self.pca_basis)
 
+    def resampled(self, fps: float, n_frames: int | None = None) -> "FaceTrack":
+        """This track at another frame rate (:func:`resample_frames`: PCHIP on the face PCs, head pose
+        and eye state, exact at the instants both rates share); ``n_frames`` default: the same
+        duration.  The same track when ``fps`` is its own rate and ``n_frames`` its length."""
+        n = int(round(self.n_frames * float(fps) / self.fps)) if n_frames is None else int(n_frames)
+        if fps_fraction(fps) == fps_fraction(self.fps) and n == self.n_frames:
+            return self
+        eyes = None
+        if self.eye_state is not None:
+            eyes = resample_frames(self.eye_state, self.fps, fps, n)
+            eyes[:, :2] = np.clip(eyes[:, :2], 0.0, 1.0)
+        return FaceTrack(fps=float(fps), face_pcs=resample_frames(self.face_pcs, self.fps, fps, n),
+                         head_pose=resample_frames(self.head_pose, self.fps, fps, n), pca_mean=self.pca_mean,
+                         pca_basis=self.pca_basis, marker_names=self.marker_names,
+                         source=f"{self.source}; resampled from {fps_text(self.fps)} to {fps_text(fps)} fps (pchip)",
+                         meta=dict(self.meta), rest=self.rest, eye_state=eyes)
+
     def save(self, path: str | os.PathLike) -> Path:
         """Write atomically (temp file + rename) to ``path`` (.npz)."""
         return save_npz(path, {
-            "format": np.array(TRACK_FORMAT), "fps": np.float64(self.fps), "face_pcs": self.face_pcs,
+            "format": np.array(TRACK_FORMAT), "fps": np.float64(self.fps), "fps_rational": np.array(fps_text(self.fps)),
+            "face_pcs": self.face_pcs,
             "head_pose": self.head_pose, "head_pose_names": np.array(HEAD_POSE_NAMES), "pca_mean": self.pca_mean,
             "pca_basis": self.pca_basis, "marker_names": np.array(self.marker_names), "source": np.array(self.source)}
             | ({"rest": self.rest} if self.rest is not None else {})
@@ -172,7 +192,7 @@ class FaceTrack:
                                   "'avstim estimate run'") from None
         try:
             return cls(
-                fps=float(data["fps"]),
+                fps=_stored_fps(path, data),
                 face_pcs=data["face_pcs"],
                 head_pose=data["head_pose"],
                 pca_mean=data["pca_mean"],
@@ -185,3 +205,48 @@ class FaceTrack:
             )
         except AvstimError as exc:
             raise AvstimError(str(exc).replace("face track:", f"{path}:", 1)) from None
+
+
+def _stored_fps(path: Path, data) -> float:
+    """A track file's rate: its exact ``fps_rational`` (``"30000/1001"``) where it has one, else ``fps``."""
+    if "fps_rational" not in data:
+        return float(data["fps"])
+    from .cliargs import parse_fps
+
+    try:
+        return float(parse_fps(str(data["fps_rational"]), f"{path}: field 'fps_rational'", warn=False))
+    except AvstimError as exc:
+        raise AvstimError(f"{exc}; remake the track with 'avstim estimate run'") from None
+
+
+def resample_frames(a: np.ndarray, fps_in: float, fps_out: float, n_out: int) -> np.ndarray:
+    """(T, C) rows at ``fps_in`` (row ``k`` at ``k / fps_in`` s) -> (n_out, C) rows at ``fps_out``.
+
+    Piecewise cubic Hermite interpolation (PCHIP, :class:`scipy.interpolate.PchipInterpolator`) of
+    each column: it passes through every input row, does not overshoot (a run of equal rows, e.g.
+    lips held closed, stays exactly equal; a value in [0, 1] stays in it), and is C1.  Output rows at
+    an instant the input has (``i / fps_out == k / fps_in``, decided on the exact rates of
+    :func:`estimation.cliargs.fps_fraction`) are that input row, bit for bit; instants after the last
+    input row hold it (at most one input frame at the end of an audio file).
+    """
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim != 2 or a.shape[0] < 1:
+        raise AvstimError(f"resample_frames: rows have shape {a.shape}; expected (T, C) with T >= 1")
+    if n_out < 1:
+        raise AvstimError(f"resample_frames: n_out={n_out}; pass a positive frame count")
+    r = fps_fraction(fps_in) / fps_fraction(fps_out)  # input frames per output frame
+    num = np.arange(n_out, dtype=np.int64) * r.numerator
+    k, rem = num // r.denominator, num % r.denominator
+    T = a.shape[0]
+    out = np.empty((n_out, a.shape[1]))
+    exact = (rem == 0) & (k < T)
+    out[exact] = a[k[exact]]
+    past = k >= T - 1
+    out[past & ~exact] = a[-1]
+    inner = ~exact & ~past
+    if inner.any():
+        from scipy.interpolate import PchipInterpolator
+
+        u = k[inner] + rem[inner] / r.denominator
+        out[inner] = PchipInterpolator(np.arange(T, dtype=np.float64), a, axis=0, extrapolate=False)(u)
+    return out
