@@ -8,7 +8,10 @@
   sha1 test part only) as JSON, no training, with the inner-lip closure checks where the
   recordings have inner lips; ``--holdout F`` instead trains on the sha1 split of DIR and scores its test part;
 * ``run --audio X.wav --out track.npz [--fps F] [--face-method M] [--head-method M]
-  [--head-seed N] [--eyes speech|open|none] [--eye-seed N] [--scene S] [--rest pauses|off]``.
+  [--head-seed N] [--eyes speech|open|none] [--eye-seed N] [--scene S] [--rest pauses|off]``
+  (the models run at their own rate, the track is resampled to ``--fps``: 25, 50, 30000/1001, ...);
+  ``run --markers REC.npz --out track.npz [--fps F]``: a track from a GRID-style marker recording
+  (:mod:`estimation.markers`); ``run --emg ...``: from EMG.
 
 Handlers are ``(args) -> int`` stored as ``args.func``; user errors raise
 :class:`AvstimError` (the main CLI prints it and exits 2).
@@ -25,7 +28,7 @@ from render.atomic import check_output_file
 from render.atomic import write_text as _atomic_write_text
 from render.errors import AvstimError
 
-from .cliargs import positive_fps
+from .cliargs import fps_arg, positive_fps
 
 log = logging.getLogger(__name__)
 
@@ -100,42 +103,68 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+_AUDIO_ONLY = ("--face-method", "--head-method", "--head-seed", "--eyes", "--eye-seed", "--scene", "--rest")
+
+
 def cmd_run(args) -> int:
     out = Path(args.out)
     if out.suffix != ".npz":
         raise AvstimError(f"--out {out}: track files are .npz; pass a path ending in .npz")
     check_output_file(out, "--out", example="track.npz")
     fps = positive_fps(args.fps, "--fps")
-    wrong = (["--face-method", "--head-method", "--head-seed", "--eyes", "--eye-seed", "--scene", "--rest"] if args.emg
-             else ["--emg-method"])
+    source = "--emg" if args.emg else "--markers" if args.markers else "--audio"
+    wrong = {"--emg": _AUDIO_ONLY, "--markers": _AUDIO_ONLY + ("--emg-method",), "--audio": ("--emg-method",)}[source]
     wrong = [o for o in wrong if getattr(args, o[2:].replace("-", "_")) is not None]
     if wrong:
         raise AvstimError(f"--out {out}: {', '.join(wrong)} do(es) not apply to a track from "
-                          + ("EMG (use --emg-method)" if args.emg else "audio (use --face-method / --head-method)"))
+                          + {"--emg": "EMG (use --emg-method)", "--markers": "measured markers (only --fps does)",
+                             "--audio": "audio (use --face-method / --head-method)"}[source])
     if args.emg:
         from .emg.pipeline import track_from_emg
 
         track = track_from_emg(args.emg, fps=fps, method=args.emg_method)
+    elif args.markers:
+        track = _markers_track(args.markers, fps)
     else:
-        from .audio import load_audio
-        from .pipeline import estimate_track
-
-        if args.eye_seed is not None and args.eye_seed < 0:
-            raise AvstimError(f"--eye-seed {args.eye_seed}: give a non-negative integer")
-        if args.scene is not None:
-            from scenes import presets
-
-            if args.scene not in presets.PRESETS:
-                raise AvstimError(f"--scene {args.scene!r} is not known; valid: {', '.join(sorted(presets.PRESETS))}")
-        audio, sr = load_audio(args.audio)
-        eyes = args.eyes or "speech"
-        track = estimate_track(audio, sr, fps=25.0 if fps is None else fps, face_method=args.face_method,
-                               head_method=args.head_method, source=str(args.audio), head_seed=args.head_seed or 0,
-                               eyes=None if eyes == "none" else eyes, eye_seed=args.eye_seed or 0,
-                               scene=args.scene or "perception", rest=(args.rest or "pauses") == "pauses")
+        track = _audio_track(args, fps)
     track.save(out)
     print(out)
     return 0
+
+
+def _markers_track(path: str, fps: float | None):
+    """``--markers``: a GRID-style recording's track (:func:`estimation.markers.track_from_recording`),
+    resampled to ``fps`` when given."""
+    from .markers import load_motion, motion_file_kind
+
+    try:
+        kind = motion_file_kind(path)
+    except ValueError as exc:
+        raise AvstimError(f"--markers {path}: not a marker recording ({exc}); pass a GRID-style motion .npz "
+                          "(markers, head_pose, marker_names, fps), e.g. ../shared/data/grid_s1/<id>.npz") from None
+    if kind != "grid":
+        raise AvstimError(f"--markers {path}: this is already a face track (it has pca_basis); pass a marker "
+                          "recording, or use the track as it is ('avstim render --track')")
+    return load_motion(path, fps=fps, where="--markers")
+
+
+def _audio_track(args, fps: float | None):
+    from .audio import load_audio
+    from .pipeline import estimate_track
+
+    if args.eye_seed is not None and args.eye_seed < 0:
+        raise AvstimError(f"--eye-seed {args.eye_seed}: give a non-negative integer")
+    if args.scene is not None:
+        from scenes import presets
+
+        if args.scene not in presets.PRESETS:
+            raise AvstimError(f"--scene {args.scene!r} is not known; valid: {', '.join(sorted(presets.PRESETS))}")
+    audio, sr = load_audio(args.audio)
+    eyes = args.eyes or "speech"
+    return estimate_track(audio, sr, fps=25.0 if fps is None else fps, face_method=args.face_method,
+                          head_method=args.head_method, source=str(args.audio), head_seed=args.head_seed or 0,
+                          eyes=None if eyes == "none" else eyes, eye_seed=args.eye_seed or 0,
+                          scene=args.scene or "perception", rest=(args.rest or "pauses") == "pauses")
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -173,12 +202,18 @@ def register(subparsers) -> argparse.ArgumentParser:
                         "'estimate train --holdout F' left out)")
     e.set_defaults(func=cmd_evaluate)
 
-    r = sub.add_parser("run", help="estimate a face track from speech audio or from orofacial EMG")
+    r = sub.add_parser("run", help="estimate a face track from speech audio or from orofacial EMG, or make one from "
+                                   "measured markers")
     src = r.add_mutually_exclusive_group(required=True)
     src.add_argument("--audio", help="speech audio (wav/flac), any rate, mixed to mono")
     src.add_argument("--emg", help="EMG recording (.npz recording file, .edf/.bdf, .c3d analog channels)")
+    src.add_argument("--markers", help="measured markers: a GRID-style motion .npz (markers, head_pose, marker_names, "
+                                       "fps; inner_lips used where present), projected on the shipped face PCA, "
+                                       "gaps interpolated, head pose as recorded")
     r.add_argument("--out", required=True, help="output track .npz")
-    r.add_argument("--fps", type=float, default=None, help="frame rate (default 25; for EMG the file's)")
+    r.add_argument("--fps", type=fps_arg, default=None,
+                   help="frame rate, a number or an exact fraction such as 30000/1001 (default 25; for EMG and "
+                        "--markers the file's); the models run at their own rate and the track is resampled to it")
     r.add_argument("--emg-method", default=None, choices=EMG_METHODS,
                    help=f"EMG estimator (default {DEFAULT_EMG_METHOD})")
     r.add_argument("--face-method", default=None, choices=FACE_METHODS, help="face estimator")

@@ -77,6 +77,18 @@ def mode_weights(track, face: FaceModel) -> np.ndarray:
     return face.weights_from_marker_offsets(scale * offsets, lip_offsets)
 
 
+def _checked_fps(fps) -> float:
+    """``fps`` (25, 29.97, "30000/1001", a Fraction) as the float of its exact rate
+    (:func:`estimation.cliargs.parse_fps`; 29.97 is 30000/1001, with a warning)."""
+    from estimation.cliargs import parse_fps
+
+    try:
+        return float(parse_fps(fps, "--fps"))
+    except AvstimError:
+        raise AvstimError(f"--fps is {fps}; it must be a positive, finite number or a fraction such as 30000/1001"
+                          ) from None
+
+
 def _check_options(out_dir: Path, *, stem: str, preset: str, spp, width, height, fps: float, bits: int) -> int:
     """Everything about the options that can be checked before any input is read; returns the
     video stream's bit depth."""
@@ -87,8 +99,7 @@ def _check_options(out_dir: Path, *, stem: str, preset: str, spp, width, height,
     for name, v in (("--spp", spp), ("--size width", width), ("--size height", height)):
         if v is not None and v < 1:
             raise AvstimError(f"{name} is {v}; it must be a positive integer")
-    if not (np.isfinite(fps) and fps > 0):
-        raise AvstimError(f"--fps is {fps}; it must be a positive, finite number")
+    _checked_fps(fps)
     if not stem or stem in (".", "..") or any(c in stem for c in "/\\\0"):
         raise AvstimError(f"--stem {stem!r}: give a plain file name stem without '/', '\\' (the files go into --out)")
     blocked = output_blocker(out_dir, include_self=True)
@@ -109,25 +120,30 @@ def _check_options(out_dir: Path, *, stem: str, preset: str, spp, width, height,
 
 
 def _motion(track, audio, sr: int, *, fps: float, n_frames: int, audio_path: Path):
-    """(FaceTrack, description of its source): estimated from the audio, or loaded and checked
-    against the audio's frame count."""
-    from estimation.track import FaceTrack
-
+    """(FaceTrack, description of its source): estimated from the audio, or read from a motion file
+    (a FaceTrack or a GRID motion .npz, as the farm's ``motion = "measured"`` reads it:
+    :func:`estimation.markers.load_motion`), resampled to ``fps`` when it is at another rate, and
+    checked against the audio's frame count."""
     if track is None:
         from estimation.pipeline import estimate_track
 
         return (estimate_track(audio, sr, fps=fps, n_frames=n_frames, source=str(audio_path), eyes=None),
                 "estimated from audio by the shipped models")
+    from estimation.cliargs import fps_fraction, fps_text
+    from estimation.markers import load_motion
+
     track_path = Path(track)
-    track = FaceTrack.load(track_path)
-    if abs(track.fps - fps) > 1e-9:
-        raise AvstimError(f"{track_path}: track is at {track.fps:g} fps but --fps is {fps:g}; "
-                          f"pass --fps {track.fps:g}")
+    native = load_motion(track_path, where="--track")
+    track = native.resampled(fps) if fps_fraction(native.fps) != fps_fraction(fps) else native
+    desc = str(track_path)
+    if track is not native:
+        desc += f" (resampled from {fps_text(native.fps)} to {fps_text(fps)} fps, pchip)"
+        log.info("%s: track at %s fps resampled to --fps %s", track_path, fps_text(native.fps), fps_text(fps))
     if track.n_frames < n_frames:
         raise AvstimError(f"{track_path}: track has {track.n_frames} frames ({track.duration_s:.3f} s) but the "
                           f"audio {audio_path.name} needs {n_frames} ({len(audio) / sr:.3f} s); "
                           "make the track from the same audio")
-    return track, str(track_path)
+    return track, desc
 
 
 def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, face=None,
@@ -151,6 +167,7 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
 
     t_start = time.time()
     audio_path, out_dir = Path(audio_path), Path(out_dir)
+    fps = _checked_fps(fps)
     vdepth = _check_options(out_dir, stem=stem, preset=preset, spp=spp, width=width, height=height, fps=fps,
                             bits=bits)
     profile = display_profile(display)

@@ -24,7 +24,7 @@ import numpy as np
 from render.atomic import sha256_file  # noqa: F401  (re-exported for the farm modules)
 from render.errors import AvstimError
 from render.farm import conditions as cond
-from render.farm.spec import TRACK_FILE, Job, Stimulus, _slug, gaze_slug, noise_path, track_file_kind
+from render.farm.spec import Job, Stimulus, _slug, gaze_slug, noise_path
 
 log = logging.getLogger(__name__)
 
@@ -127,42 +127,11 @@ def _excerpt(st: Stimulus, fps: float) -> tuple[np.ndarray, int]:
 
 
 def _measured_track(st: Stimulus, fps: float):
-    """A FaceTrack from a FaceTrack .npz or a GRID motion .npz (markers, and inner lips where the
-    file has them, projected by name on the shipped face PCA and closure mode with the vertical
-    inner gap kept as measured, :func:`estimation.closure.project_markers`; invalid (NaN) frames
-    interpolated)."""
-    from estimation.closure import project_markers, track_basis
-    from estimation.models import load_closure_model, load_pca, pca_rest
-    from estimation.track import FaceTrack
+    """The FaceTrack of a measured-motion file (FaceTrack .npz or GRID motion .npz) at the job's rate,
+    read as ``avstim render --track`` reads it (:func:`estimation.markers.load_motion`)."""
+    from estimation.markers import load_motion
 
-    try:  # checked by spec.load_job too; the file can change in between
-        kind = track_file_kind(st.track)
-    except ValueError as exc:
-        raise AvstimError(f"{st.track}: [[stimulus]] '{st.id}' track is not a track file ({exc}); "
-                          f"pass {TRACK_FILE} as track") from None
-    if kind == "facetrack":
-        track = FaceTrack.load(st.track)
-    else:
-        with np.load(st.track, allow_pickle=False) as z:
-            markers = np.asarray(z["markers"], dtype=np.float64)
-            pose = np.asarray(z["head_pose"], dtype=np.float64)
-            names = tuple(z["marker_names"].tolist())
-            rate = float(z["fps"])
-            if "inner_lips" in z.files and "inner_lip_names" in z.files:  # markers + inner lips, by name
-                markers = np.concatenate([markers, np.asarray(z["inner_lips"], dtype=np.float64)], axis=1)
-                names = names + tuple(z["inner_lip_names"].tolist())
-        pca = load_pca()
-        closure = load_closure_model(pca=pca)
-        markers = _interp_nan(markers.reshape(len(markers), -1)).reshape(markers.shape)
-        pose = _interp_nan(pose)
-        mean, basis = track_basis(pca, closure)
-        track = FaceTrack(fps=rate, face_pcs=project_markers(pca, markers, names, closure), head_pose=pose,
-                          pca_mean=mean, pca_basis=basis, marker_names=tuple(pca.meta.get("marker_names", names)),
-                          source=f"measured: {st.track}", rest=pca_rest(pca))
-    if abs(track.fps - fps) > 1e-9:
-        raise AvstimError(f"{st.track}: the track is at {track.fps:g} fps but the job renders at {fps:g}; "
-                          f"set [job] fps = {track.fps:g}")
-    return track
+    return load_motion(st.track, fps=fps, where=f"[[stimulus]] '{st.id}' track")
 
 
 def _excerpt_track(track, path, st: Stimulus, fps: float, n: int, fix: str):
@@ -176,18 +145,6 @@ def _excerpt_track(track, path, st: Stimulus, fps: float, n: int, fix: str):
     return FaceTrack(fps=track.fps, face_pcs=track.face_pcs[f:f + n], head_pose=track.head_pose[f:f + n],
                      pca_mean=track.pca_mean, pca_basis=track.pca_basis, marker_names=track.marker_names,
                      source=track.source, rest=track.rest, meta=dict(track.meta))
-
-
-def _interp_nan(a: np.ndarray) -> np.ndarray:
-    a = np.array(a, dtype=np.float64)
-    t = np.arange(len(a))
-    for j in range(a.shape[1]):
-        ok = np.isfinite(a[:, j])
-        if not ok.any():
-            raise AvstimError("the measured track has no valid frame; pick another utterance")
-        if not ok.all():
-            a[:, j] = np.interp(t, t[ok], a[ok, j])
-    return a
 
 
 def _utterance(st: Stimulus, fps: float, methods: dict) -> _Utterance:

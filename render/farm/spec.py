@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
 
+from estimation.markers import MOTION_FILE as TRACK_FILE  # noqa: F401  (re-exported for the farm modules)
 from render.errors import AvstimError
 from render.farm.tomlpos import Locator
 
@@ -49,6 +50,24 @@ def _is_path(v) -> bool:
     return isinstance(v, str) and v != ""
 
 
+def _is_fps(v) -> bool:
+    from estimation.cliargs import parse_fps
+
+    try:
+        parse_fps(v, warn=False)
+    except AvstimError:
+        return False
+    return isinstance(v, (int, float, str)) and not isinstance(v, bool)
+
+
+def _job_fps(v) -> float:
+    """``[job] fps`` (25, 29.97, "30000/1001") as the float whose exact fraction it is
+    (:func:`estimation.cliargs.parse_fps`: 29.97 is 30000/1001, with a warning)."""
+    from estimation.cliargs import parse_fps
+
+    return float(parse_fps(v, "[job] fps"))
+
+
 def _is_even(v) -> bool:
     return _is_int(v) and v >= 2 and v % 2 == 0
 
@@ -76,7 +95,7 @@ _JOB_KEYS = {
     "read_roots": _Key(lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v),
                        "a list of folder paths", 'read_roots = ["../../shared/data"]'),
     "allow_outside_root": _Key(lambda v: isinstance(v, bool), "true or false", "allow_outside_root = false"),
-    "fps": _setting(lambda v: _is_num(v) and v > 0 and math.isfinite(v), "a positive number", "fps = 25", float),
+    "fps": _setting(_is_fps, 'a positive number or a fraction string ("30000/1001")', "fps = 25", _job_fps),
     "scene": _setting(lambda v: isinstance(v, str), "a scene preset name", 'scene = "perception"'),
     "width": _setting(_is_even, "an even positive integer", "width = 64"),
     "height": _setting(_is_even, "an even positive integer", "height = 48"),
@@ -571,27 +590,12 @@ def _check_out_dir(ck, text: str, out: Path) -> None:
             "a symbolic link to a missing place"), "move that file away or point out to a folder")
 
 
-TRACK_FILE = "a FaceTrack .npz (with pca_basis) or a GRID motion .npz (markers, head_pose, marker_names, fps)"
-
-
 def track_file_kind(path) -> str:
     """'facetrack' or 'grid' for a track file (:data:`TRACK_FILE`); ValueError saying what
-    the file is otherwise.  Used by the job check and again when the plan reads it."""
-    import numpy as np
+    the file is otherwise (:func:`estimation.markers.motion_file_kind`, which the plan reads it with)."""
+    from estimation.markers import motion_file_kind
 
-    try:
-        z = np.load(path, allow_pickle=False)
-    except Exception as exc:  # noqa: BLE001 - any unreadable file gets the same clear message
-        raise ValueError(f"not a NumPy .npz archive: {exc.__class__.__name__}") from None
-    if not hasattr(z, "files"):
-        raise ValueError("a single array (.npy)")
-    with z:
-        files = set(z.files)
-    if "pca_basis" in files:
-        return "facetrack"
-    if {"markers", "head_pose", "marker_names", "fps"} <= files:
-        return "grid"
-    raise ValueError(f"it holds {', '.join(sorted(files)) or 'no arrays'}")
+    return motion_file_kind(path)
 
 
 def _check_track(ck, where: tuple, text: str, path: Path, sid: str) -> None:
