@@ -8,7 +8,9 @@
   sha1 test part only) as JSON, no training, with the inner-lip closure checks where the
   recordings have inner lips; ``--holdout F`` instead trains on the sha1 split of DIR and scores its test part;
 * ``run --audio X.wav --out track.npz [--fps F] [--face-method M] [--head-method M]
-  [--head-seed N] [--eyes speech|open|none] [--eye-seed N] [--scene S] [--rest pauses|off]``.
+  [--head-seed N] [--eyes speech|open|none] [--eye-seed N] [--scene S] [--rest pauses|off]``;
+* ``import-c3d C3D|DIR ... --map MAP --out DIR [--fps F] [--no-tracks]``: a recording folder (for ``train
+  --data``) and measured tracks (for ``render --track``) from a lab's C3D trials (:mod:`estimation.c3d`).
 
 Handlers are ``(args) -> int`` stored as ``args.func``; user errors raise
 :class:`AvstimError` (the main CLI prints it and exits 2).
@@ -138,6 +140,19 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_import_c3d(args) -> int:
+    from .c3d import import_c3d
+
+    fps = positive_fps(args.fps, "--fps")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise AvstimError(f"--out {out}: exists and is not a folder; pass a new folder for the recordings")
+    manifest = import_c3d(args.inputs, args.map, out, fps=25.0 if fps is None else fps, tracks=not args.no_tracks)
+    n = len(json.loads(manifest.read_text())["utterances"])
+    print(f"{n} trial(s) imported: {out} (train with: avstim estimate train --data {out} --out MODELS)")
+    return 0
+
+
 def register(subparsers) -> argparse.ArgumentParser:
     """Add the ``estimate`` command (with ``train``, ``evaluate``, ``run``) to ``subparsers``."""
     from .emg.methods import DEFAULT_EMG_METHOD, EMG_METHODS
@@ -145,7 +160,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     from .head import HEAD_METHODS
 
     p = subparsers.add_parser("estimate", help="estimate face tracks from speech; train/evaluate the estimators")
-    sub = p.add_subparsers(dest="estimate_command", metavar="{train,evaluate,run,evaluate-emg,train-emg,run-emg}")
+    sub = p.add_subparsers(dest="estimate_command",
+                           metavar="{train,evaluate,run,import-c3d,evaluate-emg,train-emg,run-emg}")
     sub.required = True
 
     t = sub.add_parser("train", help="train every shipped model from a recording folder")
@@ -195,6 +211,16 @@ def register(subparsers) -> argparse.ArgumentParser:
     r.add_argument("--scene", default=None,
                    help="scene preset whose camera the eyes look at (default perception; render with the same)")
     r.set_defaults(func=cmd_run)
+
+    c = sub.add_parser("import-c3d", help="build a recording folder (and measured tracks) from a lab's C3D trials")
+    c.add_argument("inputs", nargs="+", help="C3D trial files or folders of them (a <trial>.wav and a "
+                   "<trial>.TextGrid beside each are used where present)")
+    c.add_argument("--map", required=True, help="marker-map file (.toml/.json): the lab's marker labels on the avstim "
+                   "layout, the head markers, the audio channel (see examples/c3d/)")
+    c.add_argument("--out", required=True, help="new recording folder (manifest.json, <id>.flac, <id>.npz, tracks/)")
+    c.add_argument("--fps", type=float, default=None, help="frame rate of the folder (default 25, the shipped models')")
+    c.add_argument("--no-tracks", action="store_true", help="do not write tracks/<id>.npz (measured face tracks)")
+    c.set_defaults(func=cmd_import_c3d)
 
     from .emg.cli import add_commands
 
