@@ -144,4 +144,7 @@ def read_textgrid(path: str | os.PathLike) -> TextGrid:
     path = Path(path)
     if not path.is_file():
         raise AvstimError(f"{path}: TextGrid not found; pass an existing Praat .TextGrid file")
-    return parse(decode(path.read_bytes(), str(path)), str(path))
+    raw = path.read_bytes()
+    if raw.startswith(b"ooBinaryFile"):
+        raise AvstimError(f"{path}: a binary TextGrid; save it from Praat as a text file (Save as text file)")
+    return parse(decode(raw, str(path)), str(path))
