@@ -210,11 +210,13 @@ class Trial:
 
 
 def _label_index(labels: list[str]) -> dict[str, int]:
-    """label -> index; a ``Subject:Label`` label also answers to ``Label`` (exact labels win)."""
-    idx = {}
+    """label -> index; a ``Subject:Label`` label also answers to ``Label`` where only one subject has it
+    (exact labels win)."""
+    short: dict[str, list[int]] = {}
     for i, lab in enumerate(labels):
         if ":" in lab:
-            idx.setdefault(lab.split(":", 1)[1].strip(), i)
+            short.setdefault(lab.split(":", 1)[1].strip(), []).append(i)
+    idx = {k: v[0] for k, v in short.items() if len(v) == 1}
     idx.update({lab: i for i, lab in enumerate(labels)})
     return idx
 
