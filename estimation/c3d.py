@@ -366,19 +366,18 @@ class HeadFrame:
 
 
 def _fit(X: np.ndarray, ref: np.ndarray, w: np.ndarray):
-    """Weighted rigid fits X_i ~ R_i ref + t_i of full frames X (N, K, 3): (R (N, 3, 3), t (N, 3))."""
-    from scipy.spatial.transform import Rotation
-
+    """Weighted rigid fits X_i ~ R_i ref + t_i of full frames X (N, K, 3) (Kabsch, all frames at once):
+    (R (N, 3, 3) proper rotations, t (N, 3))."""
     wn = w / w.sum()
     qc = wn @ ref
-    R = np.empty((len(X), 3, 3))
-    t = np.empty((len(X), 3))
-    for i, P in enumerate(X):
-        pc = wn @ P
-        rot, _ = Rotation.align_vectors(P - pc, ref - qc, weights=wn)
-        R[i] = rot.as_matrix()
-        t[i] = pc - R[i] @ qc
-    return R, t
+    pc = np.einsum("k,nki->ni", wn, X)
+    cov = np.einsum("k,nki,kj->nij", wn, X - pc[:, None], ref - qc)  # sum_k w_k (P_k - pc)(Q_k - qc)^T
+    U, _, Vt = np.linalg.svd(cov)
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.repeat(np.eye(3)[None], len(X), 0)
+    D[:, 2, 2] = np.where(d == 0, 1.0, d)
+    R = U @ D @ Vt
+    return R, pc - R @ qc
 
 
 def _gpa(X: np.ndarray, w: np.ndarray, iters: int = 4):

@@ -56,7 +56,7 @@ def _truth(audio, sr, rate, seconds, seed):
 
 
 def _write_trial(path, style, audio, sr, *, seed=0, seconds=1.2, gaps=None, drop=(), wav=False, analog_rate=16000,
-                 audio_cut=0.0, flat_tail=0.0):
+                 audio_cut=0.0, flat_tail=0.0, head_noise=None):
     """One synthetic C3D trial; returns (head-frame markers (T, 26, 3), pose (T, 6)) at the C3D rate."""
     import ezc3d
     import soundfile as sf
@@ -71,6 +71,9 @@ def _write_trial(path, style, audio, sr, *, seed=0, seconds=1.2, gaps=None, drop
     labels = [style["label"](n) for n in names] + [style["label"](h) for h in HEAD]
     keep = [i for i in range(len(labels)) if i >= len(names) or names[i] not in drop]
     lab = lab + np.random.default_rng(seed + 1).normal(scale=0.02 * style["scale"], size=lab.shape)
+    for name, sd in (head_noise or {}).items():  # a loose head marker (skin over a muscle, a wobbly band)
+        j = labels.index(style["label"](name))
+        lab[:, j] += np.random.default_rng(seed + 2).normal(scale=sd * style["scale"], size=lab[:, j].shape)
     for (name, a, b) in gaps or ():
         lab[a:b, labels.index(style["label"](name))] = np.nan
     c = ezc3d.c3d()
@@ -180,6 +183,30 @@ def test_import_recovers_head_frame_markers_and_pose(tmp_path, speech, style):
     with np.load(tmp_path / "rec" / "head_reference.npz") as z:
         assert z["reference_shape_mm"].shape == (4, 3) and abs(z["stable_weight"].sum() - 1) < 1e-9
         assert np.abs(z["reference_shape_mm"] - np.array(list(HEAD.values()))).max() < 0.2
+
+
+def test_noisy_head_marker_is_down_weighted(tmp_path, speech):
+    """The weighted Procrustes (grid_s1 README step 6): a head marker with 1.5 mm of jitter gets a smaller
+    weight, and the pose stays close to the truth."""
+    truth = _session(tmp_path / "c3d", QUALISYS, speech, n=2, head_noise={"FHEAD": 1.5})
+    import_c3d([tmp_path / "c3d"], QUALISYS["map"], tmp_path / "rec", tracks=False)
+    with np.load(tmp_path / "rec" / "head_reference.npz") as z:
+        w = dict(zip(z["head_marker_labels"], z["stable_weight"]))
+        assert w["Q_FHEAD"] < 0.5 * min(w["Q_NASION"], w["Q_HEAD_L"], w["Q_HEAD_R"])
+        assert z["residual_rms_mm"][list(z["head_marker_labels"]).index("Q_FHEAD")] > 1.0
+    from estimation.c3d import head_frame
+    from estimation.rigid import rigid_pose
+
+    mmap = load_marker_map(QUALISYS["map"])
+    trials = [read_trial(tmp_path / "c3d" / f"trial {k}.c3d", mmap) for k in (1, 2)]
+    frame = head_frame(trials, mmap)
+    H = frame.to_frame(trials[0].get(frame.labels))
+    want = truth[0][1][:, :3] - truth[0][1][:, :3].mean(0)
+    err = {}
+    for name, w in (("weighted", frame.weights), ("unweighted", None)):
+        rot = rigid_pose(H, frame.reference, weights=w)[:, :3]
+        err[name] = float(np.sqrt(np.mean((rot - rot.mean(0) - want) ** 2)))
+    assert err["weighted"] < 0.6 * err["unweighted"], err
 
 
 def test_imported_folder_trains_and_renders(tmp_path, speech):
