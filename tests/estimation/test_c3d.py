@@ -210,7 +210,8 @@ def test_noisy_head_marker_is_down_weighted(tmp_path, speech):
 
 
 def test_imported_folder_trains_and_renders(tmp_path, speech):
-    """Both styles' folders pass training's loader and train (linear face + head); a measured track renders."""
+    """Both styles' folders pass training's loader and train (train_all, as 'estimate train' with the linear
+    face and head methods only, to keep it short); a measured track renders with 'render --track'."""
     from estimation.track import FaceTrack
     from estimation.train import load_dataset, train_all
     from render.cli import main
