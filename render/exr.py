@@ -44,15 +44,42 @@ def _timecode(frame: int, fps: float):
 
 EXR_COMPRESSION = {"none": "NO_COMPRESSION", "zip": "ZIP_COMPRESSION", "zips": "ZIPS_COMPRESSION",
                    "piz": "PIZ_COMPRESSION", "rle": "RLE_COMPRESSION"}
+"""The lossless OpenEXR compressions (name -> OpenEXR constant): every one reads back bit for bit."""
+DEFAULT_COMPRESSION = "zip"
+
+
+def check_exr_options(compression: str, half: bool, *, where: str = "EXR") -> None:
+    """:class:`AvstimError` naming ``where`` (the option or job key) unless ``compression`` is one of
+    :data:`EXR_COMPRESSION` and ``half`` a bool."""
+    if compression not in EXR_COMPRESSION:
+        raise AvstimError(f"{where}: EXR compression {compression!r} is not known; use one of "
+                          f"{', '.join(EXR_COMPRESSION)} (all lossless; default {DEFAULT_COMPRESSION})")
+    if not isinstance(half, bool):
+        raise AvstimError(f"{where}: half-float {half!r} is not true or false")
+
+
+def as_stored(rgb: np.ndarray, *, half: bool = False) -> np.ndarray:
+    """(H, W, 3) float32: ``rgb`` as :func:`write_exr` stores it and :func:`read_exr` reads it back:
+    the same float32 values, or (``half``) each rounded to the nearest IEEE half float (relative
+    error <= 2**-11, about 0.05 %; values above 65504 become inf).  The frame loop converts
+    this image for display, so a video and the EXR frames it was made from always agree."""
+    rgb = np.ascontiguousarray(rgb, dtype=np.float32)
+    if not half:
+        return rgb
+    with np.errstate(over="ignore"):
+        return rgb.astype(np.float16).astype(np.float32)
 
 
 def write_exr(path: Path, rgb: np.ndarray, *, frame: int, fps: float, inputs_sha256: str,
-              compression: str = "none") -> Path:
+              compression: str = DEFAULT_COMPRESSION, half: bool = False) -> Path:
     """Write linear scene-referred RGB (H, W, 3) float32 to ``path`` atomically.
 
-    ``compression`` (lossless only): 'none' (default), 'zip', 'zips', 'piz', 'rle'.  Measured on
-    a 320x240 16-spp frame: ZIP saves 3.6 % of the size at 6.6x the write time (Monte Carlo
-    noise in float32 hardly compresses), so frames are stored uncompressed by default.
+    ``compression``: one of :data:`EXR_COMPRESSION`, all lossless (default ``zip``); ``half``:
+    store 16-bit half floats instead of 32-bit floats (lossy: :func:`as_stored`).  Measured on a
+    denoised 320x240 16-spp frame of the default face (benchmarks/exr_size.py): float32 ZIP
+    saves about 4 % (PIZ 5 %, at 3x ZIP's write time), as the low mantissa bits of a rendered
+    float are noise that no lossless coder removes; half-float halves the data and then
+    compresses too, to about a quarter of the uncompressed float32 frame.
 
     Header: BT.709 chromaticities, ``framenumber``, ``timeCode`` (SMPTE, non-drop, at the
     nominal integer rate; frame pairs at 50/60 fps, none above 60: :func:`_timecode`),
@@ -65,8 +92,7 @@ def write_exr(path: Path, rgb: np.ndarray, *, frame: int, fps: float, inputs_sha
     rgb = np.ascontiguousarray(rgb, dtype=np.float32)
     if rgb.ndim != 3 or rgb.shape[2] != 3:
         raise AvstimError(f"{path}: frame has shape {rgb.shape}; expected (H, W, 3)")
-    if compression not in EXR_COMPRESSION:
-        raise AvstimError(f"EXR compression {compression!r} is not known; valid: {', '.join(EXR_COMPRESSION)}")
+    check_exr_options(compression, half, where=str(path))
     r = fractions.Fraction(fps).limit_denominator(1001)
     header = {"compression": getattr(OpenEXR, EXR_COMPRESSION[compression]), "type": OpenEXR.scanlineimage,
               "chromaticities": REC709_CHROMATICITIES, "framenumber": int(frame),
@@ -76,6 +102,9 @@ def write_exr(path: Path, rgb: np.ndarray, *, frame: int, fps: float, inputs_sha
     tc = _timecode(frame, fps)
     if tc is not None:
         header["timeCode"] = tc
+    if half:
+        with np.errstate(over="ignore"):
+            rgb = rgb.astype(np.float16)
     path = Path(path)
     with atomic_path(path) as tmp:
         OpenEXR.File(header, {"RGB": rgb}).write(str(tmp))
@@ -83,7 +112,8 @@ def write_exr(path: Path, rgb: np.ndarray, *, frame: int, fps: float, inputs_sha
 
 
 def read_exr(path: Path) -> tuple[np.ndarray, dict]:
-    """(H, W, 3) float32 and the header of an EXR written by :func:`write_exr`."""
+    """(H, W, 3) float32 and the header of an EXR written by :func:`write_exr` (half-float
+    channels are widened to float32, exactly)."""
     import OpenEXR
 
     path = Path(path)

@@ -23,20 +23,28 @@ import numpy as np
 
 from render.atomic import sha256_file, write_bytes
 from render.errors import AvstimError
-from render.exr import read_exr, write_exr
+from render.exr import DEFAULT_COMPRESSION, as_stored, check_exr_options, read_exr, write_exr
 
 
 class FrameSink:
     """Per-frame outputs: EXR (optional), display conversion, encode.  Called in frame order
-    as ``sink(i, image (H, W, 3) float32)``; keeps its own timings and clipped fractions."""
+    as ``sink(i, image (H, W, 3) float32)``; keeps its own timings and clipped fractions.
+
+    ``exr_compression`` / ``exr_half``: how the EXR frames are stored (:func:`render.exr.write_exr`);
+    with ``exr_half`` the display values are made from the half-rounded image
+    (:func:`render.exr.as_stored`), with or without ``exr_dir``, so that a video and the EXR frames
+    it is re-derived from (the farm's mux, ``avstim verify`` of an archive) always agree."""
 
     def __init__(self, writer, *, white: float, display, bits: int = 8, exr_dir: Path | None = None,
-                 fps: float, inputs_sha256: str = ""):
+                 fps: float, inputs_sha256: str = "", exr_compression: str = DEFAULT_COMPRESSION,
+                 exr_half: bool = False):
         from render.output import display_profile
 
+        check_exr_options(exr_compression, exr_half)
         self.writer, self.white, self.bits = writer, float(white), int(bits)
         self.display = display_profile(display)  # once: a profile caches its decision levels
         self.exr_dir, self.fps, self.inputs_sha256 = exr_dir, float(fps), inputs_sha256
+        self.exr_compression, self.exr_half = exr_compression, bool(exr_half)
         self.clipped: list[float] = []
         self.seconds = {"exr": 0.0, "display": 0.0, "encode": 0.0}
 
@@ -45,7 +53,10 @@ class FrameSink:
 
         t0 = time.perf_counter()
         if self.exr_dir is not None:
-            write_exr(self.exr_dir / f"{i:06d}.exr", img, frame=i, fps=self.fps, inputs_sha256=self.inputs_sha256)
+            write_exr(self.exr_dir / f"{i:06d}.exr", img, frame=i, fps=self.fps, inputs_sha256=self.inputs_sha256,
+                      compression=self.exr_compression, half=self.exr_half)
+        if self.exr_half:
+            img = as_stored(img, half=True)
         t1 = time.perf_counter()
         frame, clip = to_display(img, white=self.white, display=self.display, bits=self.bits)
         self.clipped.append(clip)
@@ -57,18 +68,21 @@ class FrameSink:
 
 
 class ExrSink:
-    """EXR frames only, each written atomically into ``out_dir``; ``frames`` lists
-    ``(i, path, sha256)`` in the order written."""
+    """EXR frames only, each written atomically into ``out_dir`` (``compression``, ``half``: see
+    :func:`render.exr.write_exr`); ``frames`` lists ``(i, path, sha256)`` in the order written."""
 
-    def __init__(self, out_dir: Path, *, fps: float, inputs_sha256: str):
+    def __init__(self, out_dir: Path, *, fps: float, inputs_sha256: str, compression: str = DEFAULT_COMPRESSION,
+                 half: bool = False):
+        check_exr_options(compression, half)
         self.out_dir, self.fps, self.inputs_sha256 = Path(out_dir), float(fps), inputs_sha256
+        self.compression, self.half = compression, bool(half)
         self.frames: list[tuple[int, str, str]] = []
         self.seconds = {"exr": 0.0}
 
     def __call__(self, i: int, img: np.ndarray) -> None:
         t0 = time.perf_counter()
         p = write_exr(self.out_dir / f"{int(i):06d}.exr", img, frame=int(i), fps=self.fps,
-                      inputs_sha256=self.inputs_sha256)
+                      inputs_sha256=self.inputs_sha256, compression=self.compression, half=self.half)
         self.frames.append((int(i), str(p), sha256_file(p)))
         self.seconds["exr"] += time.perf_counter() - t0
 
