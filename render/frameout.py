@@ -28,7 +28,9 @@ from render.exr import DEFAULT_COMPRESSION, as_stored, check_exr_options, read_e
 
 class FrameSink:
     """Per-frame outputs: EXR (optional), display conversion, encode.  Called in frame order
-    as ``sink(i, image (H, W, 3) float32)``; keeps its own timings and clipped fractions.
+    as ``sink(i, image (H, W, 3) float32)``; keeps its own timings and the clipped fractions
+    per frame: ``clipped`` (highlights: above the reference white) and ``shadow_clipped``
+    (below the display's black level, :meth:`render.output.DisplayProfile.codes`).
 
     ``exr_compression`` / ``exr_half``: how the EXR frames are stored (:func:`render.exr.write_exr`);
     with ``exr_half`` the display values are made from the half-rounded image
@@ -46,6 +48,7 @@ class FrameSink:
         self.exr_dir, self.fps, self.inputs_sha256 = exr_dir, float(fps), inputs_sha256
         self.exr_compression, self.exr_half = exr_compression, bool(exr_half)
         self.clipped: list[float] = []
+        self.shadow_clipped: list[float] = []
         self.seconds = {"exr": 0.0, "display": 0.0, "encode": 0.0}
 
     def __call__(self, i: int, img: np.ndarray) -> None:
@@ -59,7 +62,8 @@ class FrameSink:
             img = as_stored(img, half=True)
         t1 = time.perf_counter()
         frame, clip = to_display(img, white=self.white, display=self.display, bits=self.bits)
-        self.clipped.append(clip)
+        self.clipped.append(clip.highlights)
+        self.shadow_clipped.append(clip.shadows)
         t2 = time.perf_counter()
         self.writer.add_frame(frame)
         t3 = time.perf_counter()

@@ -21,7 +21,10 @@ Display profiles (:func:`display_profile` parses them; all maths is colour-scien
 A JSON file (``PATH.json`` with the same keys, e.g. ``{"profile": "gamma", "a": 0.2, ...}``)
 works too.  Exposure: linear RGB is divided by the radiance of the scene's reference white
 card so that the card maps to the display's white luminance (per gun for measured
-profiles); luminance above white is clipped and the fraction of such pixels reported.
+profiles).  Luminance above white is clipped, and so is luminance below the display's black
+level (:meth:`DisplayProfile.black_level`: e.g. a measured gamma or BT.1886 display whose
+black is not 0 cd/m2 shows everything darker than its black at code 0); the fractions of
+pixels clipped each way are reported separately (:class:`Clipping`).
 """
 
 from __future__ import annotations
@@ -30,12 +33,22 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from render.errors import AvstimError
 DISPLAYS = ("srgb", "bt1886", "gamma", "lut")
 BITS = (8, 10, 16)
+
+
+class Clipping(NamedTuple):
+    """Fractions of a frame's pixels clipped by the display encoding: ``highlights`` (some gun
+    above the reference white) and ``shadows`` (some gun below the display's black level,
+    :meth:`DisplayProfile.black_level`, so shown at code 0 however dark it is)."""
+
+    highlights: float
+    shadows: float
 
 
 # ---------------------------------------------------------------------------- display profiles
@@ -94,14 +107,33 @@ class DisplayProfile:
             d["L_max_per_gun"] = self._L_max.tolist()
         return d
 
-    def encode(self, x: np.ndarray) -> tuple[np.ndarray, float]:
-        """(H, W, 3) white-relative linear RGB -> (code values in [0, 1], clipped fraction)."""
+    def black_level(self) -> np.ndarray:
+        """(3,) per gun: the white-relative linear value below which the display clips to black
+        (code 0): 0 for sRGB, ``L_B / L_W`` for BT.1886, the luminance at code 0 over the
+        luminance at code 1 for a gamma model or a measured LUT."""
+        if "black" not in self._cache:
+            if self.name == "bt1886":
+                black = np.full(3, self.L_B / self.L_W)
+            elif self.name == "gamma":
+                import colour
+
+                g = self.gamma
+                black = (g["a"] + colour.gamma_function(np.clip(g["b"], 0, None), g["gamma"])) / self._L_max
+            elif self.name == "lut":
+                black = np.broadcast_to(self._L_min / self._L_max, (3,)).astype(np.float64)
+            else:
+                black = np.zeros(3)
+            self._cache["black"] = np.asarray(black, dtype=np.float64)
+        return self._cache["black"]
+
+    def encode(self, x: np.ndarray) -> tuple[np.ndarray, Clipping]:
+        """(H, W, 3) white-relative linear RGB -> (code values in [0, 1], clipped fractions)."""
         import colour
 
         x = np.asarray(x, dtype=np.float64)
         if x.ndim < 1 or x.shape[-1] != 3:
             raise AvstimError(f"display encoding: frame has shape {x.shape}; expected (..., 3)")
-        clipped = float(np.mean(x.max(axis=-1) > 1.0))
+        clipped = Clipping(float(np.mean(x.max(axis=-1) > 1.0)), float(np.mean((x < self.black_level()).any(-1))))
         x = np.clip(x, 0.0, 1.0)
         if self.name == "srgb":
             v = colour.cctf_encoding(x, function="sRGB")
@@ -164,9 +196,10 @@ class DisplayProfile:
             self._cache[key] = (base.astype(np.int32), nxt, inside > 1)
         return self._cache[key]
 
-    def codes(self, x: np.ndarray, bits: int, *, scale: float = 1.0) -> tuple[np.ndarray, float]:
+    def codes(self, x: np.ndarray, bits: int, *, scale: float = 1.0) -> tuple[np.ndarray, Clipping]:
         """(H, W, 3) white-relative linear RGB (times ``scale``) -> (integer code values,
-        clipped fraction); exactly ``rint(encode(x * scale)[0] * (2**bits - 1))`` (NaN -> 0),
+        clipped fractions: :class:`Clipping`); exactly ``rint(encode(x * scale)[0] * (2**bits - 1))``
+        (NaN -> 0),
         found in the decision levels of :meth:`thresholds` (a table lookup, plus a binary
         search in dense cells)."""
         x = np.asarray(x)
@@ -177,7 +210,9 @@ class DisplayProfile:
         n = self._GRID
         v = np.multiply(x.reshape(-1, 3).T, float(scale), dtype=np.float64)  # (3, P), channel-major
         peak = np.maximum(np.maximum(v[0], v[1]), v[2])
-        clipped = float(np.count_nonzero(peak > 1.0)) / max(1, v.shape[1])
+        dark = np.logical_or.reduce(v < self.black_level()[:, None], axis=0)
+        pixels = max(1, v.shape[1])
+        clipped = Clipping(float(np.count_nonzero(peak > 1.0)) / pixels, float(np.count_nonzero(dark)) / pixels)
         np.fmax(v, 0.0, out=v)  # NaN -> 0
         np.fmin(v, 1.0, out=v)
         cell = (v * n).astype(np.int32)
@@ -355,7 +390,8 @@ def to_display(rgb: np.ndarray, *, white: float, display="srgb", bits: int = 8):
     reference white card) maps to display white, then the display's inverse EOTF.
 
     ``display``: a profile name/spec or :class:`DisplayProfile`; ``bits``: 8, 10 or 16.
-    Returns (uint8 (bits=8) or uint16 array (H, W, 3), fraction of clipped pixels).
+    Returns (uint8 (bits=8) or uint16 array (H, W, 3), the fractions of pixels clipped at
+    white and at the display's black: :class:`Clipping`).
     """
     if bits not in BITS:
         raise AvstimError(f"display bit depth {bits!r} is not supported; use one of {', '.join(map(str, BITS))}")

@@ -13,7 +13,9 @@ inputs_sha256 (the hash in every EXR header), versions, variant, llvm, threads, 
 resolution, fps, frame_count, audio_sample_rate, audio_samples, video_preset, video, display
 (the profile as described), display_spec (what :func:`render.output.display_profile` parses),
 bits, video_bits, reference_white, frame_sha256 (every display frame), seeds, clipped_fraction_max,
-clipped_fraction_mean, seconds, outputs {name: sha256}, tables {name: {rows, columns}}, job.
+clipped_fraction_mean (pixels above the reference white), shadow_clipped_fraction_max,
+shadow_clipped_fraction_mean (pixels below the display's black level, shown at code 0), seconds,
+outputs {name: sha256}, tables {name: {rows, columns}}, job.
 """
 
 from __future__ import annotations
@@ -30,7 +32,8 @@ FORMAT = "avstim-stimulus/1"
 KEYS = ("format", "inputs", "inputs_sha256", "versions", "variant", "llvm", "threads", "spp", "resolution", "fps",
         "frame_count", "audio_sample_rate", "audio_samples", "video_preset", "video", "display", "display_spec",
         "bits", "video_bits", "reference_white", "frame_sha256", "seeds", "clipped_fraction_max",
-        "clipped_fraction_mean", "seconds", "outputs", "tables", "job")
+        "clipped_fraction_mean", "shadow_clipped_fraction_max", "shadow_clipped_fraction_mean", "seconds", "outputs",
+        "tables", "job")
 INPUT_KEYS = ("audio", "audio_sha256", "track", "face", "scene", "materials", "display", "bits", "eyes", "denoise")
 
 
@@ -43,9 +46,11 @@ def build(*, inputs: dict, spec: dict, fps: float, audio_samples: int, audio_sam
           video: str, profile, bits: int, video_bits: int, reference_white: float, frame_sha256: list,
           clipped: list, seeds: dict, seconds: dict, outputs: dict, backend_info=None, variant=None,
           threads=None, tables: dict | None = None, job: dict | None = None,
-          inputs_hash: str | None = None) -> dict:
+          inputs_hash: str | None = None, shadow_clipped: list | None = None) -> dict:
     """The sidecar dict.  inputs : the :data:`INPUT_KEYS`; spec : the scene spec as rendered;
-    profile : a :class:`render.output.DisplayProfile`; clipped : per-frame clipped fractions;
+    profile : a :class:`render.output.DisplayProfile`; clipped / shadow_clipped : per-frame
+    fractions of pixels clipped at white / at the display's black
+    (:class:`render.output.Clipping`);
     backend_info : a :class:`render.backend.BackendInfo` (versions, llvm, and the variant/threads
     unless given); tables : {file name: {"rows": n, "columns": [...]}} of per-frame tables."""
     missing = [k for k in INPUT_KEYS if k not in inputs]
@@ -72,6 +77,8 @@ def build(*, inputs: dict, spec: dict, fps: float, audio_samples: int, audio_sam
         "seeds": dict(seeds),
         "clipped_fraction_max": float(max(clipped)) if clipped else 0.0,
         "clipped_fraction_mean": float(sum(clipped) / len(clipped)) if clipped else 0.0,
+        "shadow_clipped_fraction_max": float(max(shadow_clipped)) if shadow_clipped else 0.0,
+        "shadow_clipped_fraction_mean": float(sum(shadow_clipped) / len(shadow_clipped)) if shadow_clipped else 0.0,
         "seconds": dict(seconds),
         "outputs": dict(outputs),
         "tables": dict(tables or {}),

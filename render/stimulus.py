@@ -221,6 +221,7 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
         inputs=inputs, inputs_hash=inputs_sha, spec=spec, fps=fps, audio_samples=len(audio), audio_sample_rate=sr,
         video_preset=preset, video=video_path.name, profile=profile, bits=bits, video_bits=vdepth,
         reference_white=white, frame_sha256=writer.frame_sha256, clipped=sink.clipped,
+        shadow_clipped=sink.shadow_clipped,
         seeds=frame_seed_rule(spec, "sha256(stem \\0 frame)[:4] little-endian & 0x7fffffff", stem=stem),
         seconds={"total": time.time() - t_start, **timing}, outputs=outputs, backend_info=backend.info(),
         tables=tables, job=dict(extra_meta) if extra_meta else None)

@@ -164,7 +164,7 @@ def mux_stimulus(task: MuxTask) -> dict:
         inputs=task.inputs, inputs_hash=task.inputs_sha256, spec=spec, fps=fps, audio_samples=len(audio),
         audio_sample_rate=sr, video_preset=task.preset, video=video.name, profile=profile, bits=8,
         video_bits=PRESETS[task.preset].depth(8), reference_white=float(task.white),
-        frame_sha256=writer.frame_sha256, clipped=sink.clipped, seeds=task.seeds,
+        frame_sha256=writer.frame_sha256, clipped=sink.clipped, shadow_clipped=sink.shadow_clipped, seeds=task.seeds,
         seconds={}, outputs=outputs,  # timings: in the job summary, so the sidecar's bytes repeat
         backend_info=backend.info(), variant=task.variant, threads=1, tables=tables, job=task.job)
     side_sha = sidecar.write_sidecar(Path(task.sidecar), side)

@@ -58,7 +58,8 @@ def test_profile_round_trip(spec, lut_file):
     prof = display_profile(f"lut:{lut_file}" if spec == "LUT" else spec)
     v, clipped = prof.encode(X)
     assert v.min() >= 0 and v.max() <= 1
-    assert clipped == pytest.approx(np.mean((X > 1).any(-1)))
+    assert clipped.highlights == pytest.approx(np.mean((X > 1).any(-1)))
+    assert clipped.shadows == pytest.approx(np.mean((X < prof.black_level()).any(-1)))
     got, want = _decode(prof, v), _target(prof, X)
     tol = 2e-3 * np.max(want) if spec == "LUT" else 1e-9 * np.max(want)  # LUT: piecewise-linear inverse
     assert np.abs(got - want).max() <= tol
@@ -80,7 +81,8 @@ def test_fast_codes_equal_the_transfer_function_rounded(spec, bits, lut_file):
     got, clipped = prof.codes(x, bits)
     assert got.dtype == (np.uint8 if bits == 8 else np.uint16)
     assert np.array_equal(got, want)
-    assert clipped == pytest.approx(np.mean((x > 1).any(-1)))
+    assert clipped.highlights == pytest.approx(np.mean((x > 1).any(-1)))
+    assert clipped == pytest.approx(prof.encode(x)[1])  # both ways of encoding count the same pixels
     # float32 frames scaled by 1 / white, as to_display does
     x32 = (x * 1.7).astype(np.float32)
     want32 = np.rint(prof.encode(x32.astype(np.float64) * (1.0 / 1.7))[0] * top)
@@ -105,9 +107,9 @@ def test_bit_depths(bits, dtype, top):
     assert v.dtype == dtype and v.max() == top and v.min() == 0
     v8, _ = to_display(rgb, white=2.0, bits=8)
     assert np.abs(v.astype(float) / top - v8 / 255.0).max() <= 0.5 / 255 + 0.5 / top
-    assert clipped == 0.0
+    assert clipped == (0.0, 0.0)
     _, clipped = to_display(rgb, white=1.0, bits=bits)
-    assert clipped == pytest.approx(np.mean((rgb > 1).any(-1)))
+    assert clipped.highlights == pytest.approx(np.mean((rgb > 1).any(-1))) and clipped.shadows == 0.0
 
 
 def test_json_profile_file(tmp_path):
@@ -170,3 +172,23 @@ def test_exr_header_time_code_and_fps(tmp_path):
     umask = os.umask(0)
     os.umask(umask)
     assert p.stat().st_mode & 0o777 == 0o666 & ~umask  # not mkstemp's 0600
+
+
+# (profile, fraction of the test frame below its black level): a measured display whose black is
+# not 0 cd/m2 shows the black background at code 0, and says so apart from the highlights
+SHADOWS = [("srgb", 0.0), ("bt1886:L_W=100,L_B=0.1", 0.5), ("gamma:a=0.3,b=0,k=1.8,gamma=2.2", 0.5),
+           ("gamma:a=0,b=0,k=1,gamma=2.2", 0.0)]
+
+
+@pytest.mark.parametrize("spec,shadows", SHADOWS, ids=[s[0] for s in SHADOWS])
+def test_shadow_and_highlight_clipping_are_reported_apart(spec, shadows):
+    rgb = np.zeros((4, 8, 3))  # top half: black background
+    rgb[2:] = 0.5
+    rgb[3, :2] = 2.0  # 2 of 32 pixels above white
+    codes, clip = to_display(rgb, white=1.0, display=spec)
+    assert clip.highlights == pytest.approx(2 / 32)
+    assert clip.shadows == pytest.approx(shadows)
+    assert np.all(codes[:2] == 0) and np.all(codes[2, :] > 0)
+    black = display_profile(spec).black_level()
+    if shadows:  # just above the black level is not clipped
+        assert to_display(np.broadcast_to(black * 1.001, (2, 2, 3)), white=1.0, display=spec)[1].shadows == 0.0
