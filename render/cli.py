@@ -68,7 +68,7 @@ def cmd_demo(args) -> int:
 
 # ---------------------------------------------------------------------------- render
 _STIMULUS_ONLY = ("audio", "track", "face", "size", "stem", "out", "no_exr", "preset", "display", "bits", "skin",
-                  "fps", "scene", "eyes", "eye_seed", "denoise")
+                  "fps", "scene", "eyes", "eye_seed", "denoise", "exr_compression", "exr_half")
 _CALIBRATION_ONLY = ("json", "variant", "image", "illuminant")
 
 
@@ -95,6 +95,9 @@ def cmd_render(args) -> int:
         raise AvstimError("avstim render: --audio is required (or use 'avstim render calibration --json OUT')")
     if not args.out:
         raise AvstimError("avstim render: --out is required (the output folder)")
+    if args.no_exr and (args.exr_half or args.exr_compression != args.parser.get_default("exr_compression")):
+        raise AvstimError("avstim render: --exr-compression / --exr-half set how the EXR frames are stored; leave "
+                          "them out with --no-exr")
     w, h = args.size if args.size else (None, None)
     out = Path(args.out)
     stem = args.stem or Path(args.audio).stem
@@ -102,12 +105,19 @@ def cmd_render(args) -> int:
                               width=w, height=h, spp=args.spp, fps=args.fps, preset=args.preset,
                               display=args.display, bits=args.bits, materials_opts={"skin": args.skin},
                               exr=not args.no_exr, progress=not args.quiet, eyes=args.eyes, eye_seed=args.eye_seed,
-                              **_denoise_kw(args))
+                              exr_compression=args.exr_compression, exr_half=args.exr_half, **_denoise_kw(args))
     video = out / f"{stem}.{PRESETS[args.preset].container}"
     _report_verify(video, sidecar, out)
     print(f"wrote {video} ({sidecar['frame_count']} frames, {args.preset}, display {sidecar['display']['profile']}, "
-          f"{sidecar['bits']}-bit, clipped <= {100 * sidecar['clipped_fraction_max']:.2f} % of pixels)")
+          f"{sidecar['bits']}-bit, {_clipping_text(sidecar)})")
     return 0
+
+
+def _clipping_text(sidecar: dict) -> str:
+    """'clipped <= X % of pixels at white, <= Y % at the display's black' (per frame, the worst frame)."""
+    hi = 100 * sidecar["clipped_fraction_max"]
+    lo = 100 * sidecar.get("shadow_clipped_fraction_max", 0.0)
+    return f"clipped <= {hi:.2f} % of pixels at white (highlights), <= {lo:.2f} % at the display's black (shadows)"
 
 
 def cmd_calibration(args) -> int:
@@ -323,6 +333,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--fps", type=float, default=25.0, help="video frame rate (default 25)")
     r.add_argument("--stem", help="output file stem (default: the audio's)")
     r.add_argument("--no-exr", action="store_true", help="skip the linear EXR frames")
+    r.add_argument("--exr-compression", default="zip", help="EXR frames' compression, all lossless: zip (default) | "
+                                                            "piz | zips | rle | none")
+    r.add_argument("--exr-half", action="store_true", help="store the EXR frames as 16-bit half floats (lossy: "
+                                                           "relative error <= 0.05 %%; about 4x smaller than float32; "
+                                                           "the video is made from the half-rounded frames)")
     r.add_argument("--out", help="output folder (required for a stimulus)")
     r.add_argument("--json", help="calibration: write the report here")
     r.add_argument("--variant", choices=["spectral", "rgb"], help="calibration: Mitsuba variant (default spectral, "

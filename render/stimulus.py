@@ -108,6 +108,27 @@ def _check_options(out_dir: Path, *, stem: str, preset: str, spp, width, height,
     return vdepth
 
 
+def _check_settings(spec: dict, *, track, materials_opts, eyes: str, exr_compression: str, exr_half: bool) -> None:
+    """The options that need the scene spec (``presets.get``'s), checked before the audio is read:
+    even size, skin mode, eye mode, EXR storage, and that a given track file exists."""
+    from estimation.eyes import EYE_MODES
+    from render.exr import check_exr_options
+    from scenes.materials import SKIN_MODES
+
+    if spec["width"] % 2 or spec["height"] % 2:
+        raise AvstimError(f"--size {spec['width']}x{spec['height']}: width and height must be even "
+                          "(the video codecs subsample chroma by 2)")
+    skin = (materials_opts or {}).get("skin", "surface")
+    if skin not in SKIN_MODES:  # the message scenes.materials.skin gives when it builds the material
+        raise AvstimError(f"skin mode {skin!r} is not known; valid: {', '.join(SKIN_MODES)}")
+    if eyes not in EYE_MODES:
+        raise AvstimError(f"--eyes {eyes!r} is not known; use one of: {', '.join(EYE_MODES)}")
+    check_exr_options(exr_compression, exr_half, where="--exr-compression")
+    if track is not None and not Path(track).is_file():
+        raise AvstimError(f"--track {track}: file not found; pass a face track .npz (or leave --track out to "
+                          "estimate the motion from the audio)")
+
+
 def _motion(track, audio, sr: int, *, fps: float, n_frames: int, audio_path: Path):
     """(FaceTrack, description of its source): estimated from the audio, or loaded and checked
     against the audio's frame count."""
@@ -135,7 +156,8 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
                     spp: int | None = None, fps: float = 25.0, preset: str = "playback",
                     display="srgb", bits: int = 8, exr: bool = True, progress: bool = True,
                     materials_opts: dict | None = None, extra_meta: dict | None = None, eyes: str = "speech",
-                    eye_seed: int = 0, denoise: str | None = None) -> dict:
+                    eye_seed: int = 0, denoise: str | None = None, exr_compression: str = "zip",
+                    exr_half: bool = False) -> dict:
     """Render one stimulus; returns the sidecar dict (also written as ``<stem>.json``, see
     :mod:`render.sidecar`).
 
@@ -145,7 +167,11 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
     eyes : ``speech`` | ``open`` (:data:`estimation.eyes.EYE_MODES`): a track's own eye state is used
     with ``speech``, else it is modelled from the audio and the head motion with ``eye_seed``, the
     scene's camera as the gaze target; denoise : ``oidn`` | ``off`` (:mod:`render.denoise`; None: the
-    scene preset's).
+    scene preset's); exr_compression, exr_half : how the EXR frames are stored
+    (:func:`render.exr.write_exr`: lossless compression; half floats, lossy, and then the video is
+    made from the half-rounded frames too).
+
+    Every option is checked before the audio is read (:func:`_check_options`, :func:`_check_settings`).
     """
     from estimation.audio import load_audio
 
@@ -155,15 +181,17 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
                             bits=bits)
     profile = display_profile(display)
     spec = presets.get(scene, width=width, height=height, spp=spp, fps=float(fps), denoise=denoise)
+    _check_settings(spec, track=track, materials_opts=materials_opts, eyes=eyes, exr_compression=exr_compression,
+                    exr_half=exr_half)
+    if face is None or (isinstance(face, str) and is_face_name(face)):
+        face = face_path(face or "default")  # a shipped face by name: its file (textures beside it)
+    face_model = _load_face(face)
     audio, sr = load_audio(audio_path)
     n_frames = int(round(fps * len(audio) / sr))
     if n_frames < 1:
         raise AvstimError(f"{audio_path}: audio is {len(audio) / sr:.3f} s, shorter than one video frame; "
                           "pass a longer recording")
     track, track_src = _motion(track, audio, sr, fps=fps, n_frames=n_frames, audio_path=audio_path)
-    if face is None or (isinstance(face, str) and is_face_name(face)):
-        face = face_path(face or "default")  # a shipped face by name: its file (textures beside it)
-    face_model = _load_face(face)
     if face is not None and not isinstance(face, FaceModel):
         face_model.provenance.setdefault("source", str(face))
     weights = mode_weights(track, face_model)[:n_frames]
@@ -172,9 +200,6 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
     for name, arr in (("face PCs", weights), ("head pose", poses)):
         if not np.isfinite(arr).all():
             raise AvstimError(f"{track_src}: the track's {name} hold NaN/inf; re-estimate or repair the track")
-    if spec["width"] % 2 or spec["height"] % 2:
-        raise AvstimError(f"--size {spec['width']}x{spec['height']}: width and height must be even "
-                          "(the video codecs subsample chroma by 2)")
     base_dir = Path(face).parent if isinstance(face, (str, os.PathLike)) else None
     # builds the scene: validates materials/textures before anything is written
     renderer = FaceRenderer(face_model, spec, materials=materials_opts, base_dir=base_dir)
@@ -189,13 +214,15 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
               "face": face_model.provenance.get("source", str(face)), "scene": spec,
               "materials": renderer.material_summary, "display": profile.describe(), "bits": bits,
               "eyes": eye_desc, "denoise": renderer.denoise_summary}
+    if exr_half:  # the display frames are made from the half-rounded image: another video
+        inputs["exr_half"] = True
     inputs_sha = sidecar.inputs_sha256(inputs)
     white = float(presets.reference_white(spec).mean())
     writer = StimulusWriter(video_path, width=spec["width"], height=spec["height"], fps=fps,
                             audio=audio, sample_rate=sr, preset=preset, display=profile, bits=bits)
     tmp_exr = Path(tempfile.mkdtemp(prefix=f".tmp-{stem}_exr-", dir=out_dir)) if exr else None
     sink = FrameSink(writer, white=white, display=profile, bits=bits, exr_dir=tmp_exr, fps=fps,
-                     inputs_sha256=inputs_sha)
+                     inputs_sha256=inputs_sha, exr_compression=exr_compression, exr_half=exr_half)
     try:
         timing = run_frames(renderer, n_frames,
                             lambda i: renderer.posed_vertices(weights[i], poses[i], eye_state=eye_states[i]),

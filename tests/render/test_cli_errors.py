@@ -119,6 +119,33 @@ def test_render_bad_input_acceptance(tmp_path, capsys, speech_wav, face, name, a
     assert not out.exists() or list(out.iterdir()) == []
 
 
+# every option is checked before the audio is read: with an audio file that does not exist, the
+# error names the bad option, not the audio
+OPTION_FIRST = [
+    ("odd size", ["--size", "33x24"], r"--size 33x24: width and height must be even"),
+    ("unknown skin mode", ["--skin", "wax"], r"skin mode 'wax' is not known"),
+    ("unknown EXR compression", ["--exr-compression", "lzma"], r"--exr-compression: EXR compression 'lzma'"),
+    ("missing face file", ["--face", "FACE"], r"face/x\.npz"),
+    ("missing track file", ["--track", "TRACK"], r"--track .*track/x\.npz: file not found"),
+    ("unknown display profile", ["--display", "cinema"], r"display profile 'cinema' is not known"),
+    ("unknown scene", ["--scene", "disco"], r"disco.*perception"),
+    ("bad bits", ["--bits", "12"], r"--bits is 12"),
+]
+
+
+@pytest.mark.parametrize("name,args,match", OPTION_FIRST, ids=[c[0] for c in OPTION_FIRST])
+def test_options_are_checked_before_the_audio_is_read(tmp_path, capsys, name, args, match):
+    import re
+
+    args = [str(tmp_path / a.lower() / "x.npz") if a in ("FACE", "TRACK") else a for a in args]
+    out = tmp_path / "out"
+    rc, err = _run(capsys, ["render", "--audio", str(tmp_path / "nope.wav"), *args, "--out", str(out), "--quiet"])
+    assert rc == 2 and len(err) == 1, err
+    assert re.search(match, err[0]), err[0]
+    assert "nope.wav" not in err[0]
+    assert not out.exists()
+
+
 def test_demo_bad_audio(tmp_path, capsys):
     bad = tmp_path / "x.flac"
     bad.write_bytes(b"\0" * 100)

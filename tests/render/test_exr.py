@@ -80,3 +80,35 @@ def test_bad_exr_options(tmp_path, frame, name, kw, match):
     with pytest.raises(AvstimError, match=match):
         ExrSink(tmp_path, fps=25.0, inputs_sha256="x", **kw)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_render_exr_half_archive_is_bit_exact_to_its_half_frames(tmp_path, capsys, speech_wav, track_file):
+    """``avstim render --exr-half``: half-float frames, and an archive video bit-exact to the display
+    frames ``avstim verify`` re-derives from them (the video is made from the half-rounded image)."""
+    import OpenEXR
+
+    from render.cli import main
+
+    out = tmp_path / "out"
+    assert main(["render", "--audio", str(speech_wav), "--track", str(track_file), "--size", "32x24", "--spp", "1",
+                 "--out", str(out), "--quiet", "--preset", "archive", "--bits", "16", "--exr-half",
+                 "--exr-compression", "piz"]) == 0
+    side = json.loads((out / "speech.json").read_text())
+    assert side["inputs"]["exr_half"] is True
+    exr = out / "speech_exr" / "000004.exr"
+    with OpenEXR.File(str(exr)) as f:
+        assert f.channels()["RGB"].pixels.dtype == np.float16
+    assert _compression(exr) == "PIZ_COMPRESSION"
+    capsys.readouterr()
+    assert main(["verify", str(out / "speech.mkv")]) == 0
+    assert "bit-exact to the display frames re-derived from 30 EXR frames" in capsys.readouterr().out
+
+
+def test_exr_options_with_no_exr_are_refused(tmp_path, capsys, speech_wav, track_file):
+    from render.cli import main
+
+    assert main(["render", "--audio", str(speech_wav), "--track", str(track_file), "--out", str(tmp_path / "o"),
+                 "--no-exr", "--exr-half"]) == 2
+    assert "--exr-compression / --exr-half set how the EXR frames are stored; leave them out with --no-exr" in \
+        capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

@@ -47,10 +47,17 @@ def test_archive_16bit_bt1886_bit_exact(tmp_path, capsys, speech_wav, track_file
 
 
 @pytest.mark.parametrize("preset,suffix,display", [("prores", "mov", "srgb"),
-                                                   ("playback", "mp4", "gamma:a=0.2,b=0,k=2.5,gamma=2.2")])
+                                                   ("playback", "mp4", "gamma:a=0.3,b=0,k=1.8,gamma=2.2")])
 def test_other_presets_verify(tmp_path, capsys, speech_wav, track_file, preset, suffix, display):
     out = _render(tmp_path, speech_wav, track_file, "--preset", preset, "--display", display, "--no-exr")
-    capsys.readouterr()
+    # clipping at white and at the display's black, each reported: the gamma display's black level
+    # (a = 0.3 cd/m2, 7.6 % of its white) lies at the grey background's luminance (about 8 % of white)
+    said = capsys.readouterr().out
+    side = json.loads((out / "speech.json").read_text())
+    shadows = side["shadow_clipped_fraction_max"]
+    assert (shadows > 0.05) if display.startswith("gamma") else (shadows == 0.0)
+    assert f"<= {100 * shadows:.2f} % at the display's black (shadows)" in said
+    assert f"clipped <= {100 * side['clipped_fraction_max']:.2f} % of pixels at white (highlights)" in said
     assert main(["verify", str(out / f"speech.{suffix}"), "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["ok"] and rep["facts"]["frames"] == 30
