@@ -3,7 +3,8 @@
 Layout of ``[job] out``::
 
     manifest.jsonl              finished frames and stimuli, sha256 each
-    frames/<unit>/000000.exr    linear frames (lossless, one file each)
+    frames/<unit>/000000.exr    linear frames (one file each; ``[job] exr = false``: removed once
+                                the unit's stimuli are muxed)
     stimuli/<id>.mp4, .json     the stimuli and their sidecars (``avstim verify`` reads them)
     stimuli.csv, stimuli.json   the stimulus list (PsychoPy conditions file)
 
@@ -336,9 +337,42 @@ class JobRun:
                 else:
                     self.frame_sha[uid][i] = sha
                     self.variants[uid].add(self.manifest.records[("frame", uid, i)].get("variant"))
+            if miss and not self.job.exr and self.muxed_without_frames(uid):
+                miss = []
             self.skipped += unit.n_frames - len(miss)
             todo[uid] = miss
         return todo
+
+    def muxed_without_frames(self, uid: str) -> bool:
+        """``[job] exr = false``: a unit's frames are removed once its stimuli are muxed, so the unit
+        is done when the manifest still records all its frames for these inputs and every stimulus
+        of the unit verifies against those frames' hashes (then ``frame_sha`` holds them); else
+        its missing frames are rendered again."""
+        unit = self.plan.units[uid]
+        recs = [self.manifest.records.get(("frame", uid, i)) for i in range(unit.n_frames)]
+        if any(r is None or r.get("inputs") != unit.inputs_sha256 for r in recs):
+            return False
+        saved = dict(self.frame_sha[uid]), set(self.variants[uid])
+        self.frame_sha[uid] = {i: r["sha256"] for i, r in enumerate(recs)}
+        self.variants[uid] = {r.get("variant") for r in recs}
+        for s in self.by_unit.get(uid, []):
+            meta = _sidecar_meta(self.job, self.plan, s, sorted(v for v in self.variants[uid] if v))
+            if self.manifest.stimulus_ok(self.out, s.id, self.stim_inputs(s, meta)) is None:
+                self.frame_sha[uid], self.variants[uid] = saved
+                return False
+        return True
+
+    def discard_frames(self, uid: str) -> None:
+        """``[job] exr = false``: remove unit ``uid``'s EXR frames once all of its stimuli are done
+        (the manifest keeps their hashes, for the stimuli's inputs on a rerun)."""
+        if self.job.exr or any(s.id not in self.done_stims for s in self.by_unit.get(uid, [])):
+            return
+        d = self.out / "frames" / uid
+        if d.is_dir():
+            import shutil
+
+            shutil.rmtree(d, ignore_errors=True)
+            log.info("exr = false: removed the EXR frames of unit %s (its stimuli are muxed)", uid)
 
     def _submit_kw(self) -> dict:
         kw = {"pure": False, "retries": 1}
@@ -358,7 +392,8 @@ class JobRun:
                                  face_path=str(plan.face_path), face_sha256=plan.face_sha256, scene=plan.spec,
                                  frames_dir=str(self.out / "frames" / uid), fps=self.job.fps,
                                  inputs_sha256=unit.inputs_sha256,
-                                 eye_state=None if unit.eye_state is None else unit.eye_state[ch])
+                                 eye_state=None if unit.eye_state is None else unit.eye_state[ch],
+                                 exr_compression=self.job.exr_compression, exr_half=self.job.exr_half)
                 f = self.client.submit(W.render_chunk, task, key=f"avstim-frames-{self.run_id}-{uid}-{ch[0]:06d}",
                                        priority=-order[uid], **self._submit_kw())
                 self.futures[f.key] = ("frames", uid, ch)
@@ -398,6 +433,7 @@ class JobRun:
                                    **self._submit_kw())
             self.futures[f.key] = ("mux", s.id, inputs)
             ac.add(f)
+        self.discard_frames(uid)
 
     # -- results -----------------------------------------------------------------------
     def on_failure(self, f, kind: str, name: str, extra) -> None:
@@ -440,6 +476,7 @@ class JobRun:
         self.done_stims[name] = rec
         self.mux_timings.append({k: res[k] for k in ("pid", "t_task", "wall")} | {"id": name})
         self.event("stimulus", res | {"unit": s.unit})
+        self.discard_frames(s.unit)
 
     def retried(self) -> int:
         from render.farm import worker as W
@@ -496,6 +533,9 @@ class JobRun:
         bar_f.close()
         bar_s.close()
         failed = len(self.failed_stims)
+        if not self.job.exr:
+            with contextlib.suppress(OSError):
+                (self.out / "frames").rmdir()  # when empty: every unit's frames are gone
         if failed == 0:
             write_stimulus_list(self.job, self.plan, self.done_stims)
         return {"stimuli": len(self.done_stims), "muxed_stimuli": len(self.mux_timings),
@@ -516,7 +556,8 @@ def _sidecar_meta(job, plan, s, variants) -> dict:
     jobinfo = {"name": job.name, "id": s.id, "stimulus": s.stimulus, "unit": s.unit,
                "conditions": _jsonable(s.condition), "audio_align": job.audio_align,
                "mix_gain_db": round(s.gain_db, 6), "words": _words(s.words), "video_words": _words(s.video_words),
-               "face_sha256": plan.face_sha256, "frames_dir": f"frames/{s.unit}", "display": job.display}
+               "face_sha256": plan.face_sha256, "frames_dir": f"frames/{s.unit}" if job.exr else None,
+               "display": job.display}
     if job.speech_level_dbfs is not None:  # only when set: older outputs keep their inputs hash
         jobinfo["speech_level_dbfs"] = float(job.speech_level_dbfs)
     inputs = {"audio": f"mixed by job {job.name} for stimulus {s.id} (conditions in 'job')",

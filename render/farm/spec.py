@@ -96,6 +96,12 @@ _JOB_KEYS = {
     "resources": _setting(lambda v: isinstance(v, dict) and all(_is_num(x) for x in v.values()),
                           "a table of Dask worker resources", "resources = { GPU = 1 }"),
     "microsaccades": _setting(lambda v: isinstance(v, bool), "true or false", "microsaccades = true"),
+    "exr": _setting(lambda v: isinstance(v, bool), "true or false (false: EXR frames removed once muxed)",
+                    "exr = false"),
+    "exr_compression": _setting(lambda v: isinstance(v, str), '"zip", "piz", "zips", "rle" or "none" (all lossless)',
+                                'exr_compression = "zip"'),
+    "exr_half": _setting(lambda v: isinstance(v, bool), "true or false (true: 16-bit half floats, lossy)",
+                         "exr_half = true"),
 }
 _STIM_KEYS = {
     "id": _Key(_is_id, "an id of letters, digits, '_', '-', '.'", 'id = "s1_bbaf3s"', required=True),
@@ -180,6 +186,9 @@ class Job:
     head_method: str | None = None
     resources: dict = field(default_factory=dict)
     microsaccades: bool = True  # fixational eye movements in the gaze conditions (estimation.eyes.gaze)
+    exr: bool = True  # keep the EXR frames (false: each unit's frames are removed once its stimuli are muxed)
+    exr_compression: str = "zip"  # render.exr.EXR_COMPRESSION, lossless
+    exr_half: bool = False  # 16-bit half-float frames (lossy; the videos are made from them)
     read_roots: tuple = ()
     stimuli: list = field(default_factory=list)
     axes: dict = field(default_factory=dict)  # only the axes the file names
@@ -637,6 +646,11 @@ def _check_names(ck, job: Job) -> None:
     if job.denoise is not None and job.denoise not in presets.DENOISE_METHODS:
         ck.fail(("job", "denoise"), f"unknown denoiser '{job.denoise}'",
                 f"use one of {', '.join(presets.DENOISE_METHODS)}")
+    from render.exr import EXR_COMPRESSION
+
+    if job.exr_compression not in EXR_COMPRESSION:
+        ck.fail(("job", "exr_compression"), f"unknown EXR compression '{job.exr_compression}'",
+                f"use one of {', '.join(EXR_COMPRESSION)} (all lossless; smaller, lossy frames: exr_half = true)")
     if job.video_preset not in PRESETS:
         ck.fail(("job", "video_preset"), f"unknown video preset '{job.video_preset}'",
                 f"use one of {', '.join(PRESETS)}")

@@ -28,6 +28,8 @@ class FrameTask:
     inputs_sha256: str
     threads: int = 1
     eye_state: np.ndarray | None = None  # (n, 4) estimation.eyes.EYE_STATE_NAMES, None: eyes open, ahead
+    exr_compression: str = "zip"  # how the frames are stored: render.exr.write_exr
+    exr_half: bool = False
 
 
 @dataclass

@@ -104,7 +104,8 @@ def render_chunk(task: FrameTask) -> dict:
         raise AvstimError(f"chunk of unit {task.unit}: weights {weights.shape} / poses {poses.shape} do not "
                           f"match {len(frames)} frames")
     row = {i: j for j, i in enumerate(frames)}
-    sink = ExrSink(out, fps=float(task.fps), inputs_sha256=task.inputs_sha256)
+    sink = ExrSink(out, fps=float(task.fps), inputs_sha256=task.inputs_sha256, compression=task.exr_compression,
+                   half=task.exr_half)
     eyes = task.eye_state
     t = run_frames(renderer, frames, lambda i: renderer.posed_vertices(
         weights[row[i]], poses[row[i]], eye_state=None if eyes is None else eyes[row[i]]),

@@ -104,6 +104,8 @@ def _digest(p: Path):
         d.pop("frame_sha256", None)
         d.pop("clipped_fraction_max", None)
         d.pop("clipped_fraction_mean", None)
+        d.pop("shadow_clipped_fraction_max", None)
+        d.pop("shadow_clipped_fraction_mean", None)
         for s in d.get("stimuli", []):
             s.pop("sha256", None)
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
@@ -151,4 +153,4 @@ def farm():
     import types
 
     return types.SimpleNamespace(make_job=make_job, output_hashes=output_hashes, copy_job=copy_job,
-                                 assert_same=assert_same_outputs)
+                                 assert_same=assert_same_outputs, JOB=JOB)

@@ -367,3 +367,67 @@ def test_farm_and_render_sidecars_carry_the_same_keys(reference, tmp_path, speec
     assert len(farm_rows) - 1 == farm_side["frame_count"] and farm_rows[0] == \
         (tmp_path / "r" / "s_mouth.csv").read_text().splitlines()[0]
     assert farm_side["inputs"]["denoise"]["denoiser"] == written["inputs"]["denoise"]["denoiser"]
+
+
+def _stimulus_files(out: Path) -> dict:
+    """sha256 of the videos, mouth tables and stimulus list (not the sidecars: their job entry says
+    where the frames are)."""
+    files = [p for p in sorted((out / "stimuli").iterdir()) if p.suffix != ".json"] + [out / "stimuli.csv"]
+    return {str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
+
+
+def test_exr_false_keeps_no_frames_and_resumes(reference, tmp_path, cluster_client, arctic, farm):
+    """``[job] exr = false``: each unit's frames are removed once its stimuli are muxed; the stimuli
+    are the same bytes as with the frames kept; a rerun renders and muxes nothing, and a damaged
+    video is redone from its unit's frames rendered again (then removed again)."""
+    ref_job, _, _ = reference
+    ref = _stimulus_files(ref_job.parent / "out")
+    job = farm.make_job(tmp_path / "noexr", arctic, text=farm.JOB.format(chunk=4).replace(
+        "spp = 1\n", "spp = 1\nexr = false\n"))
+    out = job.parent / "out"
+    s = run_job(job, client=cluster_client)
+    assert s["failed"] == 0 and s["rendered_frames"] == N_UNITS * N_FRAMES and s["stimuli"] == 8
+    assert not (out / "frames").exists()
+    assert _stimulus_files(out) == ref
+    side = json.loads(next((out / "stimuli").glob("*.json")).read_text())
+    assert side["job"]["frames_dir"] is None
+    s = run_job(job, client=cluster_client)
+    assert s["rendered_frames"] == 0 and s["muxed_stimuli"] == 0 and s["skipped_frames"] == N_UNITS * N_FRAMES
+    video = sorted((out / "stimuli").glob("*.mp4"))[1]
+    video.write_bytes(video.read_bytes()[:-100])
+    muxed = []
+    s = run_job(job, client=cluster_client, on_event=lambda k, i: muxed.append(i["id"]) if k == "stimulus" else None)
+    assert s["failed"] == 0 and s["rendered_frames"] == N_FRAMES and muxed == [video.stem]
+    assert not (out / "frames").exists()
+    assert _stimulus_files(out) == ref
+
+
+def test_exr_compression_and_half_in_the_farm(tmp_path, cluster_client, arctic, farm):
+    """``exr_compression`` changes how new frames are stored (the stored lossless frames are kept);
+    ``exr_half = true`` renders them again as half floats, and the stimulus is made from those."""
+    import numpy as np
+    import OpenEXR
+
+    from render.cli import main
+    from render.exr import EXR_COMPRESSION
+
+    def header(p):
+        with OpenEXR.File(str(p)) as f:
+            return str(f.header()["compression"]).rsplit(".", 1)[-1], f.channels()["RGB"].pixels.dtype
+
+    text = farm.JOB.format(chunk=4).replace('head = ["from_f0", "none"]\nsnr_db = [inf, 0]\nav_offset_ms = [0, 120]',
+                                            'head = ["none"]')
+    job = farm.make_job(tmp_path / "half", arctic, text=text)
+    out = job.parent / "out"
+    assert run_job(job, client=cluster_client)["rendered_frames"] == N_FRAMES
+    frames = sorted((out / "frames").rglob("*.exr"))
+    assert len(frames) == N_FRAMES and header(frames[0]) == (EXR_COMPRESSION["zip"], np.float32)
+    video = next((out / "stimuli").glob("*.mp4"))
+    job.write_text(text.replace("spp = 1\n", 'spp = 1\nexr_compression = "piz"\n'))
+    s = run_job(job, client=cluster_client)
+    assert s["rendered_frames"] == 0 and s["muxed_stimuli"] == 0  # lossless either way: nothing to redo
+    job.write_text(text.replace("spp = 1\n", 'spp = 1\nexr_compression = "piz"\nexr_half = true\n'))
+    s = run_job(job, client=cluster_client)
+    assert s["rendered_frames"] == N_FRAMES and s["muxed_stimuli"] == 1 and s["failed"] == 0
+    assert header(frames[0]) == (EXR_COMPRESSION["piz"], np.float16)
+    assert main(["verify", str(video)]) == 0

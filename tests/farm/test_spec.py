@@ -58,6 +58,10 @@ BAD = [
     ("non-square spp", ("spp = 1", "spp = 2"), "spp = 2", r"not a square.*use 1 or 4"),
     ("unknown denoiser", ("spp = 1", 'spp = 1\ndenoise = "nlm"'), 'denoise = "nlm"',
      r"\[job\] denoise.*unknown denoiser 'nlm'.*use one of oidn, off"),
+    ("unknown EXR compression", ("spp = 1", 'spp = 1\nexr_compression = "dwaa"'), 'exr_compression = "dwaa"',
+     r"\[job\] exr_compression: unknown EXR compression 'dwaa'; use one of none, zip, zips, piz, rle"),
+    ("exr not a bool", ("spp = 1", 'spp = 1\nexr = "no"'), 'exr = "no"',
+     r"\[job\] exr: 'no' \(str\) is not true or false"),
     ("speech level above full scale", ("spp = 1", "spp = 1\nspeech_level_dbfs = 6"), "speech_level_dbfs = 6",
      r"\[job\] speech_level_dbfs.*between -80 and 0"),
     # display: parsed by render.output.display_profile at check time (not first at the mux step)
@@ -135,7 +139,8 @@ def test_good_job_expands_the_product(tmp_path, arctic, farm):
 SETTINGS = {"fps": 30, "scene": "studio", "width": 64, "height": 48, "spp": 4, "denoise": "off",
             "display": "bt1886:L_W=120,L_B=0.1", "video_preset": "archive", "chunk_frames": 3, "seed": 7,
             "speech_level_dbfs": -20, "audio_align": "start", "face_method": "paper-nn", "head_method": "context-mlp",
-            "resources": {"GPU": 1}, "microsaccades": False}
+            "resources": {"GPU": 1}, "microsaccades": False, "exr": False, "exr_compression": "piz",
+            "exr_half": True}
 # Job fields no [job] key names: validate derives them
 DERIVED = {"path", "root", "display_spec", "display_files", "stimuli", "axes", "conditions"}
 
