@@ -69,7 +69,7 @@ def cmd_demo(args) -> int:
 
 # ---------------------------------------------------------------------------- render
 _STIMULUS_ONLY = ("audio", "track", "face", "size", "stem", "out", "no_exr", "preset", "display", "bits", "skin",
-                  "fps", "scene", "eyes", "eye_seed", "denoise", "exr_compression", "exr_half")
+                  "fps", "scene", "eyes", "eye_seed", "denoise", "exr_compression", "exr_float32")
 _CALIBRATION_ONLY = ("json", "variant", "image", "illuminant")
 
 
@@ -96,8 +96,8 @@ def cmd_render(args) -> int:
         raise AvstimError("avstim render: --audio is required (or use 'avstim render calibration --json OUT')")
     if not args.out:
         raise AvstimError("avstim render: --out is required (the output folder)")
-    if args.no_exr and (args.exr_half or args.exr_compression != args.parser.get_default("exr_compression")):
-        raise AvstimError("avstim render: --exr-compression / --exr-half set how the EXR frames are stored; leave "
+    if args.no_exr and (args.exr_float32 or args.exr_compression != args.parser.get_default("exr_compression")):
+        raise AvstimError("avstim render: --exr-compression / --exr-float32 set how the EXR frames are stored; leave "
                           "them out with --no-exr")
     w, h = args.size if args.size else (None, None)
     out = Path(args.out)
@@ -106,7 +106,8 @@ def cmd_render(args) -> int:
                               width=w, height=h, spp=args.spp, fps=args.fps, preset=args.preset,
                               display=args.display, bits=args.bits, materials_opts={"skin": args.skin},
                               exr=not args.no_exr, progress=not args.quiet, eyes=args.eyes, eye_seed=args.eye_seed,
-                              exr_compression=args.exr_compression, exr_half=args.exr_half, **_denoise_kw(args))
+                              exr_compression=args.exr_compression, exr_half=not args.exr_float32,
+                              **_denoise_kw(args))
     video = out / f"{stem}.{PRESETS[args.preset].container}"
     _report_verify(video, sidecar, out)
     print(f"wrote {video} ({sidecar['frame_count']} frames, {args.preset}, display {sidecar['display']['profile']}, "
@@ -339,9 +340,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-exr", action="store_true", help="skip the linear EXR frames")
     r.add_argument("--exr-compression", default="zip", help="EXR frames' compression, all lossless: zip (default) | "
                                                             "piz | zips | rle | none")
-    r.add_argument("--exr-half", action="store_true", help="store the EXR frames as 16-bit half floats (lossy: "
-                                                           "relative error <= 0.05 %%; about 4x smaller than float32; "
-                                                           "the video is made from the half-rounded frames)")
+    r.add_argument("--exr-float32", action="store_true", help="store the EXR frames as 32-bit floats, about 4x larger "
+                   "(default: 16-bit half floats, relative error <= 0.05 %%, the video made from the stored frames)")
     r.add_argument("--out", help="output folder (required for a stimulus)")
     r.add_argument("--json", help="calibration: write the report here")
     r.add_argument("--variant", choices=["spectral", "rgb"], help="calibration: Mitsuba variant (default spectral, "

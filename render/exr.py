@@ -46,6 +46,14 @@ EXR_COMPRESSION = {"none": "NO_COMPRESSION", "zip": "ZIP_COMPRESSION", "zips": "
                    "piz": "PIZ_COMPRESSION", "rle": "RLE_COMPRESSION"}
 """The lossless OpenEXR compressions (name -> OpenEXR constant): every one reads back bit for bit."""
 DEFAULT_COMPRESSION = "zip"
+# Stimulus frames are stored as 16-bit half floats by default (avstim render, demo, farm): a rendered
+# float32 frame compresses by 4-5 % only (its low mantissa bits are noise), half floats + ZIP are 3.96x
+# smaller (benchmarks/exr_size.py, 320x240 denoised frames: 233,586 against 926,036 bytes).  The
+# frame is rounded to half (relative error <= 2^-11, far below the 8/10-bit display step and the
+# Monte Carlo noise) *before* it is displayed and encoded, so the stored EXR is the exact frame of
+# record: it reads back identical and the video is bit-exact to it.  float32 frames: exr_half = false
+# (farm) / --exr-float32 (render).
+DEFAULT_HALF = True
 
 
 def check_exr_options(compression: str, half: bool, *, where: str = "EXR") -> None:

@@ -19,6 +19,7 @@ import numpy as np
 from render import backend, sidecar
 from render.atomic import output_blocker, publish, sha256_file
 from render.errors import AvstimError
+from render.exr import DEFAULT_HALF
 from render.frameout import FrameSink, run_frames
 from render.frames import FaceRenderer, frame_seed, frame_seed_rule
 from render.mouth import MouthTable
@@ -173,7 +174,7 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
                     display="srgb", bits: int = 8, exr: bool = True, progress: bool = True,
                     materials_opts: dict | None = None, extra_meta: dict | None = None, eyes: str = "speech",
                     eye_seed: int = 0, denoise: str | None = None, exr_compression: str = "zip",
-                    exr_half: bool = False) -> dict:
+                    exr_half: bool = DEFAULT_HALF) -> dict:
     """Render one stimulus; returns the sidecar dict (also written as ``<stem>.json``, see
     :mod:`render.sidecar`).
 

@@ -236,7 +236,7 @@ def build(job: Job, *, face=None) -> Plan:
 
     denoise = denoise_summary(spec)  # its versions too: another OIDN build gives other frames
     common = {"format": PLAN_FORMAT, "scene": spec, "face_sha256": face_sha, "fps": job.fps, "denoise": denoise}
-    if job.exr_half:  # other stored frames (half floats); only when set: older outputs keep their inputs hash
+    if job.exr_half:  # other stored frames (half floats); only when set: float32 outputs keep their inputs hash
         common["exr_half"] = True
     units: dict[str, Unit] = {}
     stims: list[StimPlan] = []

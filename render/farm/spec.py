@@ -21,6 +21,7 @@ from typing import NamedTuple
 
 from estimation.markers import MOTION_FILE as TRACK_FILE  # noqa: F401  (re-exported for the farm modules)
 from render.errors import AvstimError
+from render.exr import DEFAULT_HALF
 from render.farm.tomlpos import Locator
 
 log = logging.getLogger(__name__)
@@ -123,8 +124,8 @@ _JOB_KEYS = {
                     "exr = false"),
     "exr_compression": _setting(lambda v: isinstance(v, str), '"zip", "piz", "zips", "rle" or "none" (all lossless)',
                                 'exr_compression = "zip"'),
-    "exr_half": _setting(lambda v: isinstance(v, bool), "true or false (true: 16-bit half floats, lossy)",
-                         "exr_half = true"),
+    "exr_half": _setting(lambda v: isinstance(v, bool), "true or false (true, the default: 16-bit half floats; "
+                         "false: 32-bit floats, 4x larger)", "exr_half = false"),
 }
 _STIM_KEYS = {
     "id": _Key(_is_id, "an id of letters, digits, '_', '-', '.'", 'id = "s1_bbaf3s"', required=True),
@@ -234,7 +235,7 @@ class Job:
     microsaccades: bool = True  # fixational eye movements in the gaze conditions (estimation.eyes.gaze)
     exr: bool = True  # keep the EXR frames (false: each unit's frames are removed once its stimuli are muxed)
     exr_compression: str = "zip"  # render.exr.EXR_COMPRESSION, lossless
-    exr_half: bool = False  # 16-bit half-float frames (lossy; the videos are made from them)
+    exr_half: bool = DEFAULT_HALF  # 16-bit half-float frames (render.exr.DEFAULT_HALF; the videos are made from them)
     read_roots: tuple = ()
     stimuli: list = field(default_factory=list)
     axes: dict = field(default_factory=dict)  # only the axes the file names

@@ -29,7 +29,7 @@ class FrameTask:
     threads: int = 1
     eye_state: np.ndarray | None = None  # (n, 4) estimation.eyes.EYE_STATE_NAMES, None: eyes open, ahead
     exr_compression: str = "zip"  # how the frames are stored: render.exr.write_exr
-    exr_half: bool = False
+    exr_half: bool = False  # the plan sets it from the job (render.exr.DEFAULT_HALF by default)
 
 
 @dataclass

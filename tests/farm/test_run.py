@@ -404,7 +404,8 @@ def test_exr_false_keeps_no_frames_and_resumes(reference, tmp_path, cluster_clie
 
 def test_exr_compression_and_half_in_the_farm(tmp_path, cluster_client, arctic, farm):
     """``exr_compression`` changes how new frames are stored (the stored lossless frames are kept);
-    ``exr_half = true`` renders them again as half floats, and the stimulus is made from those."""
+    ``exr_half = false`` renders them again as 32-bit floats (the default is half floats), and the stimulus is
+    made from those."""
     import numpy as np
     import OpenEXR
 
@@ -421,13 +422,13 @@ def test_exr_compression_and_half_in_the_farm(tmp_path, cluster_client, arctic, 
     out = job.parent / "out"
     assert run_job(job, client=cluster_client)["rendered_frames"] == N_FRAMES
     frames = sorted((out / "frames").rglob("*.exr"))
-    assert len(frames) == N_FRAMES and header(frames[0]) == (EXR_COMPRESSION["zip"], np.float32)
+    assert len(frames) == N_FRAMES and header(frames[0]) == (EXR_COMPRESSION["zip"], np.float16)
     video = next((out / "stimuli").glob("*.mp4"))
     job.write_text(text.replace("spp = 1\n", 'spp = 1\nexr_compression = "piz"\n'))
     s = run_job(job, client=cluster_client)
     assert s["rendered_frames"] == 0 and s["muxed_stimuli"] == 0  # lossless either way: nothing to redo
-    job.write_text(text.replace("spp = 1\n", 'spp = 1\nexr_compression = "piz"\nexr_half = true\n'))
+    job.write_text(text.replace("spp = 1\n", 'spp = 1\nexr_compression = "piz"\nexr_half = false\n'))
     s = run_job(job, client=cluster_client)
     assert s["rendered_frames"] == N_FRAMES and s["muxed_stimuli"] == 1 and s["failed"] == 0
-    assert header(frames[0]) == (EXR_COMPRESSION["piz"], np.float16)
+    assert header(frames[0]) == (EXR_COMPRESSION["piz"], np.float32)
     assert main(["verify", str(video)]) == 0

@@ -140,7 +140,7 @@ SETTINGS = {"fps": 30, "scene": "studio", "width": 64, "height": 48, "spp": 4, "
             "display": "bt1886:L_W=120,L_B=0.1", "video_preset": "archive", "chunk_frames": 3, "seed": 7,
             "speech_level_dbfs": -20, "audio_align": "start", "face_method": "paper-nn", "head_method": "context-mlp",
             "resources": {"GPU": 1}, "microsaccades": False, "exr": False, "exr_compression": "piz",
-            "exr_half": True}
+            "exr_half": False}
 # Job fields no [job] key names: validate derives them
 DERIVED = {"path", "root", "display_spec", "display_files", "stimuli", "axes", "conditions", "design"}
 

@@ -83,7 +83,7 @@ def test_bad_exr_options(tmp_path, frame, name, kw, match):
 
 
 def test_render_exr_half_archive_is_bit_exact_to_its_half_frames(tmp_path, capsys, speech_wav, track_file):
-    """``avstim render --exr-half``: half-float frames, and an archive video bit-exact to the display
+    """``avstim render`` (half floats by default): half-float frames, and an archive video bit-exact to the display
     frames ``avstim verify`` re-derives from them (the video is made from the half-rounded image)."""
     import OpenEXR
 
@@ -91,7 +91,7 @@ def test_render_exr_half_archive_is_bit_exact_to_its_half_frames(tmp_path, capsy
 
     out = tmp_path / "out"
     assert main(["render", "--audio", str(speech_wav), "--track", str(track_file), "--size", "32x24", "--spp", "1",
-                 "--out", str(out), "--quiet", "--preset", "archive", "--bits", "16", "--exr-half",
+                 "--out", str(out), "--quiet", "--preset", "archive", "--bits", "16",
                  "--exr-compression", "piz"]) == 0
     side = json.loads((out / "speech.json").read_text())
     assert side["inputs"]["exr_half"] is True
@@ -108,7 +108,7 @@ def test_exr_options_with_no_exr_are_refused(tmp_path, capsys, speech_wav, track
     from render.cli import main
 
     assert main(["render", "--audio", str(speech_wav), "--track", str(track_file), "--out", str(tmp_path / "o"),
-                 "--no-exr", "--exr-half"]) == 2
-    assert "--exr-compression / --exr-half set how the EXR frames are stored; leave them out with --no-exr" in \
+                 "--no-exr", "--exr-float32"]) == 2
+    assert "--exr-compression / --exr-float32 set how the EXR frames are stored; leave them out with --no-exr" in \
         capsys.readouterr().err
     assert not (tmp_path / "o").exists()
