@@ -69,7 +69,7 @@ def cmd_demo(args) -> int:
 
 # ---------------------------------------------------------------------------- render
 _STIMULUS_ONLY = ("audio", "track", "face", "size", "stem", "out", "no_exr", "preset", "display", "bits", "skin",
-                  "fps", "scene", "eyes", "eye_seed", "denoise", "exr_compression", "exr_float32")
+                  "fps", "scene", "eyes", "eye_seed", "head_seed", "denoise", "exr_compression", "exr_float32")
 _CALIBRATION_ONLY = ("json", "variant", "image", "illuminant")
 
 
@@ -106,6 +106,7 @@ def cmd_render(args) -> int:
                               width=w, height=h, spp=args.spp, fps=args.fps, preset=args.preset,
                               display=args.display, bits=args.bits, materials_opts={"skin": args.skin},
                               exr=not args.no_exr, progress=not args.quiet, eyes=args.eyes, eye_seed=args.eye_seed,
+                              head_seed=args.head_seed,
                               exr_compression=args.exr_compression, exr_half=not args.exr_float32,
                               **_denoise_kw(args))
     video = out / f"{stem}.{PRESETS[args.preset].container}"
@@ -331,6 +332,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="speech: blinks timed to the speech and gaze on the camera with microsaccades (a track's own "
                         "eye state when it has one); open: no blinks, eyes still on the camera (default speech)")
     r.add_argument("--eye-seed", type=_nonneg_int, default=0, help="seed of the eye model (default 0)")
+    r.add_argument("--head-seed", type=_nonneg_int, default=0, help="seed of the estimated head motion's residual "
+                   "(without --track; default 0, as 'avstim estimate run --head-seed')")
     r.add_argument("--size", type=_size, help="WxH (default: the scene preset's, 320x240)")
     r.add_argument("--spp", type=int, help="samples per pixel (default: the scene preset's, 16; calibration 64)")
     r.add_argument("--fps", type=fps_arg, default=25.0,

@@ -141,16 +141,18 @@ def _check_settings(spec: dict, *, track, materials_opts, eyes: str, exr_compres
                           "estimate the motion from the audio)")
 
 
-def _motion(track, audio, sr: int, *, fps: float, n_frames: int, audio_path: Path):
+def _motion(track, audio, sr: int, *, fps: float, n_frames: int, audio_path: Path, head_seed: int = 0):
     """(FaceTrack, description of its source): estimated from the audio, or read from a motion file
     (a FaceTrack or a GRID motion .npz, as the farm's ``motion = "measured"`` reads it:
     :func:`estimation.markers.load_motion`), resampled to ``fps`` when it is at another rate, and
-    checked against the audio's frame count."""
+    checked against the audio's frame count.  ``head_seed``: the seed of the estimated head motion's
+    residual (:func:`estimation.pipeline.estimate_track`)."""
     if track is None:
         from estimation.pipeline import estimate_track
 
-        return (estimate_track(audio, sr, fps=fps, n_frames=n_frames, source=str(audio_path), eyes=None),
-                "estimated from audio by the shipped models")
+        return (estimate_track(audio, sr, fps=fps, n_frames=n_frames, source=str(audio_path), eyes=None,
+                               head_seed=head_seed),
+                f"estimated from audio by the shipped models (head seed {head_seed})")
     from estimation.cliargs import fps_fraction, fps_text
     from estimation.markers import load_motion
 
@@ -173,7 +175,7 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
                     spp: int | None = None, fps: float = 25.0, preset: str = "playback",
                     display="srgb", bits: int = 8, exr: bool = True, progress: bool = True,
                     materials_opts: dict | None = None, extra_meta: dict | None = None, eyes: str = "speech",
-                    eye_seed: int = 0, denoise: str | None = None, exr_compression: str = "zip",
+                    eye_seed: int = 0, head_seed: int = 0, denoise: str | None = None, exr_compression: str = "zip",
                     exr_half: bool = DEFAULT_HALF) -> dict:
     """Render one stimulus; returns the sidecar dict (also written as ``<stem>.json``, see
     :mod:`render.sidecar`).
@@ -183,7 +185,8 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
     (e.g. ``{"skin": "subsurface"}``); extra_meta : goes into the sidecar's ``job`` entry;
     eyes : ``speech`` | ``open`` (:data:`estimation.eyes.EYE_MODES`): a track's own eye state is used
     with ``speech``, else it is modelled from the audio and the head motion with ``eye_seed``, the
-    scene's camera as the gaze target; denoise : ``oidn`` | ``off`` (:mod:`render.denoise`; None: the
+    scene's camera as the gaze target; head_seed : the seed of the head motion estimated from the
+    audio (no ``track``; :func:`estimation.pipeline.estimate_track`); denoise : ``oidn`` | ``off`` (:mod:`render.denoise`; None: the
     scene preset's); exr_compression, exr_half : how the EXR frames are stored
     (:func:`render.exr.write_exr`: lossless compression; half floats, lossy, and then the video is
     made from the half-rounded frames too).
@@ -209,7 +212,8 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
     if n_frames < 1:
         raise AvstimError(f"{audio_path}: audio is {len(audio) / sr:.3f} s, shorter than one video frame; "
                           "pass a longer recording")
-    track, track_src = _motion(track, audio, sr, fps=fps, n_frames=n_frames, audio_path=audio_path)
+    track, track_src = _motion(track, audio, sr, fps=fps, n_frames=n_frames, audio_path=audio_path,
+                               head_seed=head_seed)
     if face is not None and not isinstance(face, FaceModel):
         face_model.provenance.setdefault("source", str(face))
     weights = mode_weights(track, face_model)[:n_frames]

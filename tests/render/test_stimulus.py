@@ -195,3 +195,17 @@ def test_a_signal_the_parent_ignores_stays_ignored(tmp_path, speech_wav, track_f
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
     assert (out / "speech.mp4").is_file() and "interrupted" not in err
+
+
+def test_render_head_seed_same_same_other_differs(tmp_path, speech_wav):
+    """Without --track the head motion is estimated from the audio with --head-seed (its residual): the
+    same seed renders the same frames, another seed moves the head otherwise; the sidecar says which."""
+    runs = {}
+    for name, seed in (("a", "3"), ("b", "3"), ("c", "4")):
+        out = tmp_path / name
+        assert main(["render", "--audio", str(speech_wav), "--size", "32x24", "--spp", "1", "--out", str(out),
+                     "--quiet", "--no-exr", "--eyes", "open", "--head-seed", seed]) == 0
+        sc = json.loads((out / "speech.json").read_text())
+        runs[name] = (sc["inputs"]["track"], sc["frame_sha256"])
+    assert runs["a"] == runs["b"] and "head seed 3" in runs["a"][0]
+    assert "head seed 4" in runs["c"][0] and runs["c"][1] != runs["a"][1]
