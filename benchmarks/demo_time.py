@@ -79,8 +79,8 @@ def main(argv=None) -> int:
     med = {k: {m: _median([r[m] for r in v]) for m in ("render_s", "wall_s", "cpu_s")} for k, v in res.items()}
     print(f"medians over {a.rounds} round(s), baseline {a.baseline} / current:")
     for m in ("render_s", "wall_s", "cpu_s"):
-        print(f"  {m:<9} {med['baseline'][m]:7.1f} / {med['current'][m]:7.1f}  ratio {med['current'][m] / med['baseline'][m]:.2f}"
-              f"  (issue 16 line: <= 1.50)")
+        b, c = med["baseline"][m], med["current"][m]
+        print(f"  {m:<9} {b:7.1f} / {c:7.1f}  ratio {c / b:.2f}  (issue 16 line: <= 1.50)")
     return 0
 
 

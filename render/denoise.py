@@ -4,7 +4,8 @@ Methods (:data:`scenes.presets.DENOISE_METHODS`, chosen by the scene spec's ``de
 
 ``oidn``
     Intel Open Image Denoise, the ``RT`` filter (a U-Net trained on path-traced images),
-    HDR input, ``quality`` from the scene's ``denoise_quality`` (default ``fast``), guided by the first-hit albedo and shading normal
+    HDR input, ``quality`` from the scene's ``denoise_quality`` (default ``fast``), guided by the
+    first-hit albedo and shading normal
     (a separate pass of Mitsuba's ``aov`` integrator at :data:`GUIDE_SPP` spp, box-filtered
     like the colour; OIDN prefilters the guides itself, ``cleanAux = false``).
     Through the ``pyoidn`` binding (PyPI; it ships OIDN's

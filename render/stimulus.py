@@ -186,8 +186,8 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
     eyes : ``speech`` | ``open`` (:data:`estimation.eyes.EYE_MODES`): a track's own eye state is used
     with ``speech``, else it is modelled from the audio and the head motion with ``eye_seed``, the
     scene's camera as the gaze target; head_seed : the seed of the head motion estimated from the
-    audio (no ``track``; :func:`estimation.pipeline.estimate_track`); denoise : ``oidn`` | ``off`` (:mod:`render.denoise`; None: the
-    scene preset's); exr_compression, exr_half : how the EXR frames are stored
+    audio (no ``track``; :func:`estimation.pipeline.estimate_track`); denoise : ``oidn`` | ``off``
+    (:mod:`render.denoise`; None: the scene preset's); exr_compression, exr_half : how the EXR frames are stored
     (:func:`render.exr.write_exr`: lossless compression; half floats, lossy, and then the video is
     made from the half-rounded frames too).
 

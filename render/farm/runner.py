@@ -564,6 +564,8 @@ def _sidecar_meta(job, plan, s, variants) -> dict:
               "audio_sha256": s.audio_sha256, "track": u.motion_source, "face": str(plan.face_path),
               "scene": plan.spec, "materials": plan.materials, "display": display_profile(job.display_spec).describe(),
               "bits": 8, "eyes": u.eyes, "denoise": plan.denoise}
+    if job.exr_half:  # as avstim render records it: the video is made from the half-rounded frames
+        inputs["exr_half"] = True
     return {"inputs": inputs, "job": jobinfo, "variant": ", ".join(variants) if variants else None,
             "seeds": frame_seed_rule(plan.spec, "render.frames.frame_seed(unit, frame)", unit=s.unit)}
 
