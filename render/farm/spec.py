@@ -22,7 +22,7 @@ from typing import NamedTuple
 from estimation.markers import MOTION_FILE as TRACK_FILE  # noqa: F401  (re-exported for the farm modules)
 from render.errors import AvstimError
 from render.exr import DEFAULT_HALF
-from render.farm.tomlpos import Locator
+from render.farm.tomlpos import Locator, unclosed_value_line
 
 log = logging.getLogger(__name__)
 
@@ -351,6 +351,11 @@ def load_job(path) -> Job:
         m = re.search(r"\(at line (\d+), column (\d+)\)", msg)
         line = m.group(1) if m else "1"
         msg = re.sub(r"\s*\(at line \d+, column \d+\)", "", msg) if m else msg
+        opened = unclosed_value_line(text, int(line) if m else None) if msg.startswith(("Unclosed",
+                                                                                      "Unterminated")) else None
+        if opened is not None:  # tomllib names where it gave up (often "end of document"), not the opening
+            msg = re.sub(r"\s*\(at end of document\)", "", msg) + f" (opened on line {opened} and never closed)"
+            line = str(opened)
         raise AvstimError(f"{path}:{line}: TOML syntax error: {msg}; fix the syntax "
                           "(see https://toml.io and docs/jobs.md)") from None
     return validate(data, path.resolve(), text)

@@ -97,6 +97,29 @@ def key_lines(text: str) -> dict[tuple, int]:
     return lines
 
 
+def unclosed_value_line(text: str, at: int | None = None) -> int | None:
+    """The line of the ``key = value`` whose value (array, inline table, multi-line string) is
+    open at line ``at`` (1-based; None: the end of the text) and never closed, else None.
+
+    For such a syntax error :mod:`tomllib` reports where it gave up: "at end of document"
+    (no line) or a later line; the mistake is on the line that opened the value.  A value that
+    does close later (a missing comma inside a multi-line array) gives None: tomllib's line is
+    the right one then."""
+    depth, mstring, start = 0, None, None
+    lines = text.splitlines()
+    for no, line in enumerate(lines, start=1):
+        if depth == 0 and mstring is None:
+            if at is not None and no >= at:
+                return None  # nothing open where tomllib stopped
+            a = None if _HEADER.match(line) else _ASSIGN.match(line)
+            if a:
+                depth, mstring = _scan_value(line, a.end(), 0, None)
+                start = no
+        else:
+            depth, mstring = _scan_value(line, 0, depth, mstring)
+    return start if (depth > 0 or mstring is not None) else None
+
+
 class Locator:
     """``line(path)``: the line of ``path``, else of its longest recorded prefix, else 1."""
 

@@ -53,6 +53,14 @@ BAD = [
     ("unknown table", ("[conditions]", "[condition]"), "[condition]",
      r"unknown key 'condition'.*did you mean 'conditions'"),
     ("toml syntax", ("spp = 1", "spp = = 1"), "spp = = 1", r"TOML syntax error"),
+    # an unclosed array was reported at line 1 (tomllib: "at end of document") or where tomllib gave up
+    ("unclosed array, last line", ('audio_from = ["self", "b"]', 'audio_from = ["self", "b"'), "audio_from",
+     r"TOML syntax error: Unclosed array \(opened on line 20 and never closed\)"),
+    ("unclosed array mid-file", ("spp = 1", 'spp = 1\nread_roots = ["."'), "read_roots",
+     r"TOML syntax error: Unclosed array \(opened on line 6 and never closed\)"),
+    ("unclosed multi-line string", ('out = "out"', 'out = """out'), 'out = """out', r"Unterminated string"),
+    ("missing comma in a multi-line array", ("snr_db = [inf, 0, -5.5]", "snr_db = [inf,\n 0 -5.5]"), " 0 -5.5]",
+     r"TOML syntax error: Unclosed array;"),  # the array does close: tomllib's line is the right one
     ("measured head without track", ('"other:b"]', '"measured"]'), "head =", r"no measured motion"),
     ("odd width", ("width = 32", "width = 33"), "width = 33", r"even positive integer"),
     ("unknown denoiser", ("spp = 1", 'spp = 1\ndenoise = "nlm"'), 'denoise = "nlm"',
