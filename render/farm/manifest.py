@@ -3,7 +3,8 @@
 Only the driver writes it: one line per finished item, flushed and fsync'ed, so a killed
 driver loses at most the line it was writing.  On open, the valid records are read (a
 torn last line is dropped), the latest record per item wins, and the file is rewritten
-compactly (temp file + ``os.replace``).
+compactly (temp file + ``os.replace``), with the mode of the job's other
+outputs (``0o666 & ~umask``).
 
 Records::
 
@@ -21,6 +22,7 @@ import os
 import tempfile
 from pathlib import Path
 
+from render.atomic import publish
 from render.farm.plan import sha256_file
 
 log = logging.getLogger(__name__)
@@ -55,7 +57,7 @@ class Manifest:
                 f.write(json.dumps(rec, sort_keys=True) + "\n")
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, self.path)
+        publish(tmp, self.path)  # the mode of every other output (0o666 & ~umask), not mkstemp's 0600
 
     def add(self, rec: dict) -> None:
         self.records[_key(rec)] = rec
