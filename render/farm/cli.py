@@ -25,8 +25,9 @@ def cmd_run(args) -> int:
 
     if args.workers is not None and args.workers < 1:
         raise AvstimError(f"--workers {args.workers}: give 1 or more worker processes (or leave it out)")
-    slurm_options = {"queue": args.slurm_queue, "account": args.slurm_account, "memory": args.slurm_memory,
-                     "walltime": args.slurm_walltime}
+    slurm_options = {"queue": args.slurm_queue, "account": args.slurm_account, "qos": args.slurm_qos,
+                     "memory": args.slurm_memory, "walltime": args.slurm_walltime, "cores": args.slurm_cores,
+                     "processes": args.slurm_processes, "job_extra_directives": args.slurm_directive}
     summary = run_job(args.job, scheduler=args.scheduler, workers=args.workers, slurm=args.slurm,
                       slurm_options=slurm_options, chunk_frames=args.chunk_frames, progress=not args.quiet,
                       on_event=_progress_printer(args.quiet), summary_path=args.json)
@@ -76,12 +77,19 @@ def register(subparsers):
                    "--slurm: SLURM jobs, default 2)")
     r.add_argument("--scheduler", help="address of a running Dask scheduler, e.g. tcp://HOST:8786")
     r.add_argument("--slurm", action="store_true", help="start workers as SLURM jobs (needs dask-jobqueue)")
-    r.add_argument("--slurm-queue", help="SLURM partition")
-    r.add_argument("--slurm-account", help="SLURM account")
-    r.add_argument("--slurm-memory", help="memory per SLURM worker, e.g. 4GB (default: the site's dask-jobqueue "
-                   "config, jobqueue.slurm.memory)")
-    r.add_argument("--slurm-walltime", help="walltime per SLURM worker, e.g. 01:00:00 (default: the site's "
-                   "dask-jobqueue config)")
+    site = "default: [job.slurm], else the site's dask-jobqueue config"
+    r.add_argument("--slurm-queue", help=f"SLURM partition ({site}, jobqueue.slurm.queue)")
+    r.add_argument("--slurm-account", help=f"SLURM account ({site})")
+    r.add_argument("--slurm-qos", help=f"SLURM QOS, passed as the directive --qos=QOS ({site})")
+    r.add_argument("--slurm-memory", help=f"memory per SLURM job, e.g. 4GB ({site}, jobqueue.slurm.memory)")
+    r.add_argument("--slurm-walltime", help=f"time limit per SLURM job, e.g. 01:00:00 ({site})")
+    r.add_argument("--slurm-cores", type=int, help=f"cores per SLURM job ({site}; else 1)")
+    r.add_argument("--slurm-processes", type=int, help="single-threaded worker processes per SLURM job "
+                   "(default: the cores per job)")
+    r.add_argument("--slurm-directive", action="append", metavar="OPTION",
+                   help="an extra sbatch option for the worker jobs, written as '#SBATCH OPTION' (repeatable; "
+                        "added after [job.slurm] job_extra_directives); give it with '=', e.g. "
+                        "--slurm-directive=--gres=gpu:1")
     r.add_argument("--chunk-frames", type=int, help="frames per task (default: [job] chunk_frames, 8)")
     r.add_argument("--json", metavar="SUMMARY", help="also write the summary as JSON to this file")
     r.add_argument("--quiet", action="store_true", help="no progress bars")

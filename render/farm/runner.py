@@ -84,8 +84,13 @@ def _lock(out: Path):
 def open_client(*, scheduler: str | None = None, workers: int | None = None, slurm: bool = False,
                 slurm_options: dict | None = None, threads: int = 1):
     """A ``distributed.Client``: an in-process LocalCluster (default), an existing
-    scheduler, or SLURM workers via dask-jobqueue.  Yields (client, description)."""
-    from distributed import Client, LocalCluster
+    scheduler, or SLURM workers via dask-jobqueue (their jobs submitted before this yields: a
+    refused ``sbatch`` is an :class:`AvstimError` here).  Yields (client, description).
+
+    An interrupt (KeyboardInterrupt: Ctrl-C, or SIGTERM through ``render.cli``) closes the
+    client and cluster with distributed's loggers silenced; the local cluster's workers ignore
+    the signals themselves (:mod:`render.farm.worker_signals`), so no worker prints a traceback."""
+    from distributed import Client
 
     if logging.getLogger().getEffectiveLevel() > logging.INFO:
         logging.getLogger("distributed").setLevel(logging.WARNING)
@@ -103,38 +108,66 @@ def open_client(*, scheduler: str | None = None, workers: int | None = None, slu
         except (OSError, TimeoutError) as exc:
             raise AvstimError(f"--scheduler {scheduler}: cannot connect ({exc.__class__.__name__}: {exc}); "
                               "start one with 'dask scheduler' or leave --scheduler out for a local cluster") from None
-        try:
+        with _closing(client):
             yield client, f"scheduler {scheduler}"
-        finally:
-            client.close()
         return
     if slurm:
-        SLURMCluster = _slurm_cluster_class()
-        try:
-            cluster = SLURMCluster(**slurm_kwargs(slurm_options),
-                                   job_script_prologue=[f"export {k}={v}" for k, v in env.items()])
-        except ValueError as exc:  # dask-jobqueue: a setting neither given nor in the site's config
-            raise AvstimError(f"SLURM cluster: {exc}; pass it (--slurm-memory, --slurm-walltime, ...) or set it "
-                              "under jobqueue.slurm in the site's dask config") from None
-        cluster.scale(jobs=workers or 2)
-        desc = f"SLURM ({workers or 2} jobs)"
+        cluster, desc = start_slurm_cluster(slurm_options, workers or 2, env)
     else:
-        n = workers or max(1, min(2, os.cpu_count() or 1))
-        # the workers' own logs (a failed task's full Task(...) dump) only with --verbose; the
-        # driver logs one line per failed task
-        quiet = logging.getLogger().getEffectiveLevel() > logging.INFO
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, env=env,
-                               dashboard_address=":0", silence_logs=logging.CRITICAL if quiet else logging.ERROR)
-        desc = f"local cluster ({n} worker processes x 1 thread)"
-    client = Client(cluster)
+        cluster, desc = _local_cluster(workers, env)
     nanny = logging.getLogger("distributed.nanny")
     nanny.addFilter(_quiet_shutdown)
     try:
-        yield client, desc
+        with _closing(cluster):
+            client = Client(cluster)
+            with _closing(client):
+                yield client, desc
     finally:
-        client.close()
-        cluster.close()
         nanny.removeFilter(_quiet_shutdown)
+
+
+def _local_cluster(workers: int | None, env: dict):
+    from distributed import LocalCluster
+
+    from render.farm import worker_signals
+
+    n = workers or max(1, min(2, os.cpu_count() or 1))
+    # the workers' own logs (a failed task's full Task(...) dump) only with --verbose; the
+    # driver logs one line per failed task
+    quiet = logging.getLogger().getEffectiveLevel() > logging.INFO
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, env=env, dashboard_address=":0",
+                           silence_logs=logging.CRITICAL if quiet else logging.ERROR,
+                           preload=[worker_signals.PRELOAD])
+    return cluster, f"local cluster ({n} worker processes x 1 thread)"
+
+
+@contextlib.contextmanager
+def _closing(thing):
+    """``thing.close()`` on the way out; after an interrupt with distributed's loggers silenced
+    (the cancelled tasks and closing comms of an expected stop would log errors and tracebacks)."""
+    try:
+        yield thing
+    except KeyboardInterrupt:
+        with _silenced():
+            thing.close()
+        raise
+    except BaseException:
+        thing.close()
+        raise
+    else:
+        thing.close()
+
+
+@contextlib.contextmanager
+def _silenced():
+    """All logging off for a moment (``logging.disable``): a child logger such as
+    ``distributed.nanny`` logs through its own level, so silencing ``distributed`` alone is not enough."""
+    before = logging.root.manager.disable
+    logging.disable(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        logging.disable(before)
 
 
 def _quiet_shutdown(record: logging.LogRecord) -> bool:
@@ -144,18 +177,154 @@ def _quiet_shutdown(record: logging.LogRecord) -> bool:
     return not str(record.msg).startswith("Worker process still alive after")
 
 
+# -- SLURM -------------------------------------------------------------------------------------
+
+SLURM_TOOLS = ("sbatch", "squeue", "scancel")  # submit, reach the controller, cancel on close
+SLURM_FLAGS = {"queue": "--slurm-queue", "account": "--slurm-account", "qos": "--slurm-qos",
+               "memory": "--slurm-memory", "walltime": "--slurm-walltime", "cores": "--slurm-cores",
+               "processes": "--slurm-processes", "job_extra_directives": "--slurm-directive"}
+_NO_SLURM = "or leave --slurm out for a local cluster"
+
+
+def slurm_preflight(timeout: float = 30.0) -> None:
+    """What ``--slurm`` needs, checked before anything is planned or written: dask-jobqueue,
+    ``sbatch`` / ``squeue`` / ``scancel`` on PATH and a SLURM controller that answers ``squeue``."""
+    import getpass
+    import shutil
+    import subprocess
+
+    _slurm_cluster_class()
+    missing = [c for c in SLURM_TOOLS if shutil.which(c) is None]
+    if missing:
+        raise AvstimError(f"--slurm: {', '.join(repr(c) for c in missing)} not found on PATH "
+                          f"(PATH={os.environ.get('PATH', '')}); run it on a SLURM login node or load the site's "
+                          f"slurm module, {_NO_SLURM}")
+    try:
+        who = ["-u", getpass.getuser()]
+    except (KeyError, OSError):
+        who = ["--me"]
+    try:
+        p = subprocess.run(["squeue", "-h", "-o", "%i", *who], capture_output=True, text=True, timeout=timeout,
+                           stdin=subprocess.DEVNULL)
+    except subprocess.TimeoutExpired:
+        raise AvstimError(f"--slurm: 'squeue' gave no answer in {timeout:g} s: the SLURM controller is unreachable "
+                          f"from this host; check 'sinfo' here or ask the site's admins, {_NO_SLURM}") from None
+    except OSError as exc:
+        raise AvstimError(f"--slurm: cannot run 'squeue' ({exc.strerror or exc}); check the slurm installation, "
+                          f"{_NO_SLURM}") from None
+    if p.returncode != 0:
+        raise AvstimError(f"--slurm: the SLURM controller did not answer ('squeue' exited {p.returncode}: "
+                          f"{_last_line(p.stderr)}); check 'sinfo' here or ask the site's admins, {_NO_SLURM}")
+
+
+def _last_line(text: str) -> str:
+    lines = [ln.strip() for ln in (text or "").splitlines() if ln.strip()]
+    return lines[-1] if lines else "no message"
+
+
+def slurm_settings(job_slurm: dict | None, cli: dict | None) -> dict:
+    """``[job.slurm]`` with the CLI's ``--slurm-*`` flags over it (``--slurm-directive`` options
+    are added after the file's ``job_extra_directives``); the flags' values are checked here."""
+    from render.farm.spec import slurm_problem
+
+    opts = dict(job_slurm or {})
+    for key, value in (cli or {}).items():
+        if value is None or value == []:
+            continue
+        why = slurm_problem(key, value)
+        if why:
+            raise AvstimError(f"{SLURM_FLAGS.get(key, key)}: {why}")
+        opts[key] = [*opts.get(key, []), *value] if key == "job_extra_directives" else value
+    return opts
+
+
 def slurm_kwargs(options: dict | None) -> dict:
-    """dask-jobqueue ``SLURMCluster`` keywords: the options that were set; the rest is left to the
-    site's dask-jobqueue config (``jobqueue.slurm.*``).  ``cores`` / ``processes`` default to 1
-    (one single-threaded render worker per job: bit-identical frames, see render.farm.worker) only
-    where the config has no value either."""
+    """dask-jobqueue ``SLURMCluster`` keywords from :func:`slurm_settings`: the options that were
+    set; the rest is left to the site's dask-jobqueue config (``jobqueue.slurm.*``).
+
+    ``qos`` becomes the directive ``--qos=QOS``; given directives come after the site's
+    ``job-extra-directives`` (for sbatch the last of a repeated option wins).  The farm's workers
+    are single-threaded (one render at a time per process: bit-identical frames, see
+    render.farm.worker), so ``processes`` is ``cores`` (given or the site's; 1 where neither
+    says) and a ``cores`` / ``processes`` pair that would make threaded workers is refused."""
     import dask
 
-    kw = {k: v for k, v in (options or {}).items() if v is not None}
-    for key in ("cores", "processes"):
-        if key not in kw and dask.config.get(f"jobqueue.slurm.{key}", None) is None:
-            kw[key] = 1
+    opts = {k: v for k, v in (options or {}).items() if v is not None}
+    kw = {k: opts[k] for k in ("queue", "account", "memory", "walltime") if k in opts}
+    extra = list(opts.get("job_extra_directives", []))
+    if "qos" in opts:
+        extra.append(f"--qos={opts['qos']}")
+    if extra:
+        kw["job_extra_directives"] = [*(dask.config.get("jobqueue.slurm.job-extra-directives", None) or []), *extra]
+    site = {k: dask.config.get(f"jobqueue.slurm.{k}", None) for k in ("cores", "processes")}
+    cores = opts.get("cores", site["cores"] if "processes" not in opts else None)
+    procs = opts.get("processes", site["processes"] if "cores" not in opts else None)
+    cores, procs = cores or procs or 1, procs or cores or 1
+    if cores != procs:
+        src = ", ".join(f"{k} = {v}" for k, v in (("cores", cores), ("processes", procs)))
+        raise AvstimError(f"SLURM workers: {src} (from [job.slurm], the --slurm-* flags or the site's "
+                          f"jobqueue.slurm config) gives each Dask worker {cores / procs:g} threads, but the farm's "
+                          "workers render one frame at a time (bit-identical frames); set [job.slurm] processes = "
+                          f"{cores} (or --slurm-processes {cores}), one worker per core")
+    kw["cores"], kw["processes"] = cores, procs
     return kw
+
+
+def _check_slurm_memory(job, kw: dict) -> None:
+    """dask-jobqueue needs the memory per job (given or in the site's config): said before planning."""
+    import dask
+
+    if kw.get("memory") is None and dask.config.get("jobqueue.slurm.memory", None) is None:
+        raise AvstimError(f"{job.path}: --slurm: no memory per SLURM job is set; add memory = \"8GB\" under "
+                          "[job.slurm], pass --slurm-memory 8GB, or set jobqueue.slurm.memory in the site's dask "
+                          "config")
+
+
+def start_slurm_cluster(options: dict | None, jobs: int, env: dict):
+    """A dask-jobqueue SLURMCluster with ``jobs`` worker jobs, submitted before this returns:
+    an ``sbatch`` that fails or refuses the job (bad account, partition, QOS, directive) is one
+    :class:`AvstimError` line, the jobs already submitted are cancelled.  Returns (cluster, desc)."""
+    import dask
+
+    SLURMCluster = _slurm_cluster_class()
+    kw = slurm_kwargs(options)
+    prologue = [*(dask.config.get("jobqueue.slurm.job-script-prologue", None) or []),
+                *(f"export {k}={v}" for k, v in env.items())]
+    try:
+        cluster = SLURMCluster(**kw, job_script_prologue=prologue)
+    except ValueError as exc:  # dask-jobqueue: a setting neither given nor in the site's config
+        raise AvstimError(f"SLURM cluster: {' '.join(str(exc).split())}; pass it ([job.slurm] memory / walltime, "
+                          "--slurm-memory, ...) or set it under jobqueue.slurm in the site's dask config") from None
+    try:
+        # the jobs' specs, then submit them here and now rather than through scale()'s loop callback,
+        # whose failure is only logged (a traceback per job) while the run would wait for workers forever
+        while len(cluster.worker_spec) < jobs:
+            cluster.worker_spec.update(cluster.new_worker_spec())
+        with _silenced():
+            cluster.sync(cluster._correct_state)
+    except BaseException as exc:
+        with _silenced(), contextlib.suppress(Exception):
+            cluster.close()
+        if isinstance(exc, (RuntimeError, OSError, ValueError)):
+            raise AvstimError(f"--slurm: the worker job was not submitted ({_sbatch_reason(exc)}); fix the SLURM "
+                              "settings ([job.slurm] or the --slurm-* flags: account, queue, qos, directives) "
+                              f"or check 'sbatch' by hand, {_NO_SLURM}") from None
+        raise
+    n = kw["processes"]
+    return cluster, f"SLURM ({jobs} jobs x {n} worker process{'es' if n > 1 else ''})"
+
+
+def _sbatch_reason(exc: BaseException) -> str:
+    """One line from dask-jobqueue's submission error (its RuntimeError quotes sbatch's output)."""
+    import re
+
+    msg = str(exc)
+    m = re.search(r"Exit code: (-?\d+).*?stderr:\n(.*)", msg, re.S)
+    if m:
+        return f"sbatch exited {m.group(1)}: {_last_line(m.group(2))}"
+    if isinstance(exc, OSError) and exc.filename:
+        return f"{exc.filename}: {exc.strerror or exc}"
+    return f"{exc.__class__.__name__}: {' '.join(msg.split())[:300]}"
 
 
 def check_scheduler_address(address: str) -> None:
@@ -241,8 +410,11 @@ def run_job(job_path, *, scheduler: str | None = None, workers: int | None = Non
         raise AvstimError("--scheduler and --slurm exclude each other; pass one of them")
     if scheduler is not None:
         check_scheduler_address(scheduler)
-    if slurm:
+    if slurm:  # before anything is planned or written
         _slurm_cluster_class()
+        slurm_options = slurm_settings(job.slurm, slurm_options)
+        _check_slurm_memory(job, slurm_kwargs(slurm_options))
+        slurm_preflight()
     if chunk_frames is not None and chunk_frames < 1:
         raise AvstimError(f"--chunk-frames {chunk_frames}: must be a positive integer")
     if summary_path is not None:

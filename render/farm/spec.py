@@ -126,6 +126,7 @@ _JOB_KEYS = {
                                 'exr_compression = "zip"'),
     "exr_half": _setting(lambda v: isinstance(v, bool), "true or false (true, the default: 16-bit half floats; "
                          "false: 32-bit floats, 4x larger)", "exr_half = false"),
+    "slurm": _Key(lambda v: isinstance(v, dict), "a [job.slurm] table", '[job.slurm] with e.g. qos = "short"'),
 }
 _STIM_KEYS = {
     "id": _Key(_is_id, "an id of letters, digits, '_', '-', '.'", 'id = "s1_bbaf3s"', required=True),
@@ -236,6 +237,7 @@ class Job:
     exr: bool = True  # keep the EXR frames (false: each unit's frames are removed once its stimuli are muxed)
     exr_compression: str = "zip"  # render.exr.EXR_COMPRESSION, lossless
     exr_half: bool = DEFAULT_HALF  # 16-bit half-float frames (render.exr.DEFAULT_HALF; the videos are made from them)
+    slurm: dict = field(default_factory=dict)  # [job.slurm]: SLURMCluster settings for 'farm run --slurm'
     read_roots: tuple = ()
     stimuli: list = field(default_factory=list)
     axes: dict = field(default_factory=dict)  # only the axes the file names
@@ -263,6 +265,8 @@ def _where(path: tuple) -> str:
     if head == "stimulus" and len(path) > 1 and isinstance(path[1], int):
         rest = ".".join(str(p) for p in path[2:])
         return f"[[stimulus]] #{path[1] + 1}" + (f" {rest}" if rest else "")
+    if head == "job" and len(path) > 2 and path[1] == "slurm":
+        return "[job.slurm] " + ".".join(str(p) for p in path[2:])
     table = _TOP.get(head, f"[{head}]")
     rest = ".".join(str(p) for p in path[1:])
     return table + (f" {rest}" if rest else "")
@@ -376,6 +380,7 @@ def validate(data: dict, path: Path, text: str) -> Job:
     _check_names(ck, job)
     _check_display(ck, job, allow_outside)
     _job_face(ck, job_t, job, allow_outside)
+    job.slurm = _job_slurm(ck, job_t.get("slurm", {}))
     ids = _stimuli(ck, data.get("stimulus"), job, allow_outside)
     _conditions(ck, _section(ck, data, "conditions"), job, ids, allow_outside)
     return job
@@ -865,3 +870,56 @@ def _grid_alignment(track: Path | None) -> Path | None:
             return track if "word_labels" in z.files and "word_times" in z.files else None
     except Exception:  # noqa: BLE001 - unreadable files are reported when the track is loaded
         return None
+
+
+# [job.slurm]: the dask-jobqueue SLURMCluster settings of 'farm run --slurm' (CLI flags override them);
+# a key left out is left to the site's dask-jobqueue config (jobqueue.slurm.*).
+_WALLTIME = re.compile(r"^(?:\d+-\d+(?::\d+){0,2}|\d+(?::\d+){0,2})$")  # sbatch --time formats
+_SLURM_WORD = re.compile(r"^[^\s'\"\\;#]+$")
+
+
+def _is_bytes(v) -> bool:
+    from dask.utils import parse_bytes
+
+    try:
+        return isinstance(v, str) and parse_bytes(v) > 0
+    except ValueError:
+        return False
+
+
+SLURM_KEYS = {
+    "job_extra_directives": _Key(lambda v: isinstance(v, list) and all(
+        isinstance(x, str) and x.startswith("-") and "\n" not in x for x in v),
+        'a list of sbatch options, each starting with "-" (written as "#SBATCH OPTION")',
+        'job_extra_directives = ["--gres=gpu:1", "--constraint=avx2"]'),
+    "cores": _Key(lambda v: _is_int(v) and v >= 1, "a positive integer (cores per SLURM job)", "cores = 4"),
+    "processes": _Key(lambda v: _is_int(v) and v >= 1, "a positive integer (worker processes per SLURM job)",
+                      "processes = 4"),
+    "memory": _Key(_is_bytes, 'a memory size string (per SLURM job)', 'memory = "8GB"'),
+    "walltime": _Key(lambda v: isinstance(v, str) and bool(_WALLTIME.match(v)),
+                     'an sbatch time limit ("MM", "HH:MM:SS" or "D-HH:MM:SS")', 'walltime = "02:00:00"'),
+    "account": _Key(lambda v: isinstance(v, str) and bool(_SLURM_WORD.match(v)), "a SLURM account name",
+                    'account = "lab123"'),
+    "qos": _Key(lambda v: isinstance(v, str) and bool(_SLURM_WORD.match(v)), "a SLURM QOS name", 'qos = "short"'),
+    "queue": _Key(lambda v: isinstance(v, str) and bool(_SLURM_WORD.match(v)), "a SLURM partition name",
+                  'queue = "cpu"'),
+}
+
+
+def slurm_problem(key: str, value) -> str | None:
+    """Why ``value`` is not a valid ``[job.slurm]`` ``key`` (for the CLI flags too), or None."""
+    spec = SLURM_KEYS[key]
+    if spec.check(value):
+        return None
+    return f"{value!r} is not {spec.kind}; write e.g. {spec.example}"
+
+
+def _job_slurm(ck: _Checker, table: dict) -> dict:
+    """The checked ``[job.slurm]`` table (empty when the file has none)."""
+    _check_keys(ck, ("job", "slurm"), table, SLURM_KEYS)
+    cores, procs = table.get("cores"), table.get("processes")
+    if cores is not None and procs is not None and cores != procs:
+        ck.fail(("job", "slurm", "processes"), f"cores = {cores} with processes = {procs} gives each Dask worker "
+                f"{cores / procs:g} threads, but the farm's workers are single-threaded (bit-identical frames)",
+                "set processes = cores (one worker per core) or leave processes out")
+    return dict(table)

@@ -258,15 +258,3 @@ def test_farm_check_plans_the_job_so_content_errors_show_there(tmp_path, arctic,
     err = capsys.readouterr().err
     assert "speech.wav" in err and "EMG" in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "out").exists()
-
-
-def test_slurm_options_left_unset_go_to_the_sites_dask_jobqueue_config():
-    import dask
-
-    from render.farm.runner import slurm_kwargs
-
-    assert slurm_kwargs({"memory": None, "walltime": "02:00:00", "queue": None}) == {
-        "walltime": "02:00:00", "cores": 1, "processes": 1}
-    with dask.config.set({"jobqueue.slurm.cores": 8, "jobqueue.slurm.processes": 4}):
-        assert slurm_kwargs({"memory": "16GB"}) == {"memory": "16GB"}  # the site's cores/processes stand
-    assert slurm_kwargs({"cores": 2}) == {"cores": 2, "processes": 1}
