@@ -208,3 +208,38 @@ def test_bad_slurm_flags_are_one_line_errors(cli, match):
 
     with pytest.raises(AvstimError, match=match):
         slurm_kwargs(slurm_settings({}, cli))
+
+
+SBATCH_RUNS = """#!/bin/sh
+# run the job script here, in the background, as SLURM would on a node
+cp "$1" "$SLURM_RECORD/job-$$.sh"
+nohup sh "$SLURM_RECORD/job-$$.sh" > "$SLURM_RECORD/log-$$.txt" 2>&1 &
+echo $! > "$SLURM_RECORD/pid-$$"
+echo "Submitted batch job $$"
+"""
+SCANCEL_KILLS = """#!/bin/sh
+echo "$@" >> "$SLURM_RECORD/scancel"
+for id in "$@"; do kill "$(cat "$SLURM_RECORD/pid-$id")" 2>/dev/null; done
+exit 0
+"""
+
+
+def test_fake_slurm_that_runs_its_job_scripts_renders_the_job_identically(reference, tmp_path, arctic, farm):
+    """The whole path: [job.slurm] + flags -> job script -> workers it starts -> the same outputs
+    as a local run, and the job cancelled at the end."""
+    _, _, hashes = reference
+    job = farm.make_job(tmp_path / "job", arctic)
+    job.write_text(job.read_text().replace("[[stimulus]]", '[job.slurm]\nmemory = "2GB"\ncores = 2\n\n[[stimulus]]'))
+    b = _fake_bin(tmp_path, sbatch=SBATCH_RUNS, squeue=SQUEUE_OK, scancel=SCANCEL_KILLS)
+    env = _env(tmp_path, f"{b}{os.pathsep}{SYSTEM_PATH}")
+    p = subprocess.run([sys.executable, "-m", "render.cli", "farm", "run", str(job), "--slurm", "--workers", "1",
+                        "--slurm-directive=--constraint=avx2", "--quiet"], env=env, capture_output=True, text=True,
+                       timeout=300, cwd=job.parent)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "8 stimuli" in p.stdout and "frames rendered 20" in p.stdout, p.stdout
+    scripts = list((tmp_path / "record").glob("job-*.sh"))
+    assert len(scripts) == 1
+    text = scripts[0].read_text()
+    assert "#SBATCH --constraint=avx2" in text and "#SBATCH --cpus-per-task=2" in text and "--nworkers 2" in text
+    assert (tmp_path / "record" / "scancel").read_text().split() == [scripts[0].stem[4:]]
+    farm.assert_same(farm.output_hashes(job.parent / "out"), hashes)
