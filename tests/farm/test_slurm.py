@@ -3,6 +3,7 @@ that record what they get): a missing tool, an unreachable controller or a refus
 is one line and exit 2 before any lock or manifest exists; ``[job.slurm]`` and the
 ``--slurm-*`` flags reach the job script dask-jobqueue submits."""
 
+import importlib.util
 import os
 import stat
 import subprocess
@@ -13,7 +14,8 @@ import pytest
 
 from render.errors import AvstimError
 
-pytest.importorskip("dask_jobqueue")
+# the tests that start a SLURMCluster (dask-jobqueue is in the 'test' and 'slurm' extras)
+jobqueue = pytest.mark.skipif(importlib.util.find_spec("dask_jobqueue") is None, reason="dask-jobqueue not installed")
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -92,6 +94,7 @@ FAILURES = [
 ]
 
 
+@jobqueue
 @pytest.mark.parametrize("fakes,path,match", FAILURES, ids=["no-sbatch", "no-squeue", "controller-down", "refused"])
 def test_slurm_failure_is_one_line_exit_2_before_any_lock_or_manifest(tmp_path, arctic, farm, fakes, path, match):
     import re
@@ -108,6 +111,7 @@ def test_slurm_failure_is_one_line_exit_2_before_any_lock_or_manifest(tmp_path, 
         assert (tmp_path / "record" / "job-refused.sh").is_file()  # sbatch was really asked
 
 
+@jobqueue
 def test_slurm_without_memory_is_refused_before_planning(tmp_path, arctic, farm, monkeypatch, capsys):
     import dask
 
@@ -123,6 +127,7 @@ def test_slurm_without_memory_is_refused_before_planning(tmp_path, arctic, farm,
     _assert_nothing_written(job)
 
 
+@jobqueue
 def test_slurm_table_and_flags_reach_the_job_script_and_jobs_are_cancelled(tmp_path, arctic, farm, monkeypatch):
     from render.farm.runner import open_client, slurm_settings
     from render.farm.spec import load_job
@@ -224,6 +229,7 @@ exit 0
 """
 
 
+@jobqueue
 def test_fake_slurm_that_runs_its_job_scripts_renders_the_job_identically(reference, tmp_path, arctic, farm):
     """The whole path: [job.slurm] + flags -> job script -> workers it starts -> the same outputs
     as a local run, and the job cancelled at the end."""
