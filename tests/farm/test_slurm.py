@@ -114,6 +114,7 @@ def test_slurm_failure_is_one_line_exit_2_before_any_lock_or_manifest(tmp_path, 
 @jobqueue
 def test_slurm_without_memory_is_refused_before_planning(tmp_path, arctic, farm, monkeypatch, capsys):
     import dask
+    import dask_jobqueue  # noqa: F401 - its config defaults in place before dask.config.set (which restores)
 
     from render.cli import main
 
