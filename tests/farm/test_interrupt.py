@@ -15,12 +15,17 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _group_alive(pgid: int) -> bool:
-    try:
-        os.killpg(pgid, 0)
-    except ProcessLookupError:
-        return False
-    return True
+def _group_alive(pgid: int) -> list[int]:
+    """The live (not zombie) processes of process group ``pgid``, from /proc."""
+    alive = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()  # after "pid (comm)": state ppid pgrp ...
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            alive.append(int(stat.parent.name))
+    return alive
 
 
 @pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
@@ -50,7 +55,7 @@ def test_interrupt_after_the_first_frame_is_one_line(tmp_path, arctic, farm, sig
     assert proc.returncode == code, stderr[-3000:]
     assert stderr.strip() == f"avstim: interrupted ({signal.Signals(sig).name})", stderr[-3000:]
     assert "Traceback" not in stdout
-    deadline = time.time() + 30  # the workers were stopped by the driver (a zombie may wait to be reaped)
+    deadline = time.time() + 30  # the workers were stopped by the driver
     while _group_alive(proc.pid) and time.time() < deadline:
         time.sleep(0.1)
     assert not _group_alive(proc.pid), "worker processes outlived the driver"
