@@ -79,6 +79,10 @@ OPTIONS = {
     "oidn14-fast-rr2-fixed": (14, "oidn", {**_FIXED, "rr_depth": 2}, {"quality": "fast"}),
     "oidn16-fast-rr1-fixed": (16, "oidn", {**_FIXED, "rr_depth": 1}, {"quality": "fast"}),
     "oidn16-fast-rr2-guide2-fixed": (16, "oidn", {**_FIXED, "rr_depth": 2}, {"quality": "fast", "guide_spp": 2}),
+    "oidn12-fast-rr2-fixed": (12, "oidn", {**_FIXED, "rr_depth": 2}, {"quality": "fast"}),
+    "oidn12-fast-rr2-guide2-fixed": (12, "oidn", {**_FIXED, "rr_depth": 2}, {"quality": "fast", "guide_spp": 2}),
+    "oidn16-fast-rr2-d3-fixed": (16, "oidn", {**_FIXED, "rr_depth": 2, "max_depth": 3}, {"quality": "fast"}),
+    "oidn16-fast-rr1-d4-fixed": (16, "oidn", {**_FIXED, "rr_depth": 1, "max_depth": 4}, {"quality": "fast"}),
 }
 FLIP_FRAMES = 4
 # close-up boxes (x0, y0, x1, y1) as fractions of the frame (perception preset, default face)

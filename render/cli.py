@@ -304,7 +304,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     d.add_argument("--audio", help="speech file (default: CMU ARCTIC arctic_a0007.wav from the registry)")
     d.add_argument("--size", type=_size, default=(320, 240), help="WxH (default 320x240)")
-    d.add_argument("--spp", type=int, default=16, help="samples per pixel (default 16)")
+    d.add_argument("--spp", type=int, help="samples per pixel (default: the scene preset's, 12)")
     d.add_argument("--fps", type=fps_arg, default=25.0,
                    help="video frame rate: a number or an exact fraction such as 30000/1001 (default 25)")
     d.add_argument("--scene", default="perception", help="scene preset: perception | studio (default perception)")
@@ -335,7 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--head-seed", type=_nonneg_int, default=0, help="seed of the estimated head motion's residual "
                    "(without --track; default 0, as 'avstim estimate run --head-seed')")
     r.add_argument("--size", type=_size, help="WxH (default: the scene preset's, 320x240)")
-    r.add_argument("--spp", type=int, help="samples per pixel (default: the scene preset's, 16; calibration 64)")
+    r.add_argument("--spp", type=int, help="samples per pixel (default: the scene preset's, 12; calibration 64)")
     r.add_argument("--fps", type=fps_arg, default=25.0,
                    help="video frame rate: a number or an exact fraction such as 30000/1001; a --track at another "
                         "rate is resampled to it (default 25)")

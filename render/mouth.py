@@ -82,10 +82,11 @@ def camera_projector(spec: dict):
     return project
 
 
-def raster(tris: np.ndarray, x0: int, y0: int, w: int, h: int) -> np.ndarray:
+def raster(tris: np.ndarray, x0: int, y0: int, w: int, h: int, where: np.ndarray | None = None) -> np.ndarray:
     """(h, w) bool coverage of the pixel centres (x0 + i + 0.5, y0 + j + 0.5) by 2-D triangles
     tris (T, 3, 2) in pixel coordinates: each triangle tests the pixels of its own bounding box
-    (vectorised over all of them)."""
+    (vectorised over all of them); ``where`` (h, w) bool: only these pixels are tested (the others
+    stay False)."""
     mask = np.zeros((h, w), bool)
     tris = np.asarray(tris, np.float64)
     if len(tris) == 0 or w <= 0 or h <= 0:
@@ -104,6 +105,9 @@ def raster(tris: np.ndarray, x0: int, y0: int, w: int, h: int) -> np.ndarray:
     k = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
     px = lo[tid, 0] + k % n[tid, 0]
     py = lo[tid, 1] + k // n[tid, 0]
+    if where is not None:
+        sel = where[py - y0, px - x0]
+        tid, px, py = tid[sel], px[sel], py[sel]
     a, b, c = tris[tid, 0], tris[tid, 1], tris[tid, 2]
     qx, qy = px + 0.5, py + 0.5
     den = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
@@ -172,6 +176,15 @@ class MouthMeter:
                      "fitted to the 200 least-moving ones (up to %.2f mm)", float(np.sort(motion[skin_v])[:200][-1]))
             still = skin_v[np.argsort(motion[skin_v])[:200]]
         self.still = still[np.linspace(0, len(still) - 1, min(400, len(still))).astype(int)]
+        # the image areas project only the vertices they use: the lip points, the lips' and the teeth's
+        # triangles, renumbered into that subset (_img_*)
+        parts_tris = [self.upper_tris, self.lower_tris] + ([self.teeth_tris] if self.teeth_tris is not None else [])
+        self._img_v = np.unique(np.concatenate([lv] + [t.ravel() for t in parts_tris]))
+        local = np.full(len(V), -1, np.int64)
+        local[self._img_v] = np.arange(len(self._img_v))
+        self._img_lv = local[lv]
+        self._img_upper, self._img_lower = local[self.upper_tris], local[self.lower_tris]
+        self._img_teeth = local[self.teeth_tris] if self.teeth_tris is not None else None
         self.cx = float(centre[0])
 
     @property
@@ -191,9 +204,8 @@ class MouthMeter:
 
     def image_areas(self, vertices: np.ndarray) -> tuple[int, int | None]:
         """(mouth_area_px, teeth_area_px) of posed world vertices (N, 3)."""
-        lv = self.face.lip_vertex
-        p2, _ = self.project(vertices)
-        lip = p2[lv]
+        p2, _ = self.project(vertices[self._img_v])
+        lip = p2[self._img_lv]
         wpx = np.linalg.norm(lip[6] - lip[7])
         x0, x1 = lip[[6, 7], 0].min(), lip[[6, 7], 0].max()
         y0, y1 = lip[:, 1].min() - 0.6 * wpx, lip[:, 1].max() + 0.6 * wpx
@@ -203,8 +215,8 @@ class MouthMeter:
             return 0, (0 if self.teeth_tris is not None else None)
         gx, gy = np.meshgrid(cols + 0.5, rows + 0.5)
         box = (int(cols[0]), int(rows[0]), len(cols), len(rows))
-        U = raster(p2[self.upper_tris], *box)
-        L = raster(p2[self.lower_tris], *box)
+        U = raster(p2[self._img_upper], *box)
+        L = raster(p2[self._img_lower], *box)
         below_u = np.maximum.accumulate(U, axis=0)  # an upper-lip pixel at or above
         above_l = np.maximum.accumulate(L[::-1], axis=0)[::-1]  # a lower-lip pixel at or below
         inside = (gx >= x0) & (gx <= x1)
@@ -217,8 +229,9 @@ class MouthMeter:
         # the teeth only within the opening's own bounding box (the lips' box is ~3x taller)
         r_in, c_in = np.nonzero(opening)
         r0, r1, c0, c1 = r_in.min(), r_in.max() + 1, c_in.min(), c_in.max() + 1
-        teeth = raster(p2[self.teeth_tris], box[0] + int(c0), box[1] + int(r0), int(c1 - c0), int(r1 - r0))
-        return area, int((teeth & opening[r0:r1, c0:c1]).sum())
+        sub = opening[r0:r1, c0:c1]
+        teeth = raster(p2[self._img_teeth], box[0] + int(c0), box[1] + int(r0), int(c1 - c0), int(r1 - r0), where=sub)
+        return area, int((teeth & sub).sum())
 
     def measure(self, vertices: np.ndarray) -> dict:
         """Descriptors of one frame: posed vertices (N, 3) world mm -> {column: value}
