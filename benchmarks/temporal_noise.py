@@ -103,14 +103,18 @@ def _pinned(denoise, overrides, denoiser_kw) -> dict:
     return out
 
 
+def _guide_spp(denoiser_kw) -> int:
+    return int((denoiser_kw or {}).get("guide_spp", 4))
+
+
 def still_renderer(face, w, h, spp, denoise, overrides=None, denoiser_kw=None):
     """A FaceRenderer of the still face (scene overrides :func:`_pinned`); ``denoiser_kw``
     {"quality": ...} is the scene's ``denoise_quality``, {"guide_spp": n} the guide pass's spp."""
     overrides = _pinned(denoise, overrides, denoiser_kw)
     spec = presets.get("perception", width=w, height=h, spp=spp, denoise=denoise, **overrides)
     r = FaceRenderer(face, spec)
-    if (denoiser_kw or {}).get("guide_spp"):  # a guide pass of other than render.denoise.GUIDE_SPP (benchmark only)
-        r._guide_spp = lambda n=int(denoiser_kw["guide_spp"]): n
+    if denoise != "off":  # the guide pass's spp: the option's, else 4 (what the names meant before 2026-12-23)
+        r._guide_spp = lambda n=_guide_spp(denoiser_kw), s=r.spp: min(n, s)
     r.set_vertices(r.posed_vertices(np.zeros(face.n_modes), np.zeros(6)))
     return r, spec
 
@@ -209,8 +213,10 @@ def run_options(face, w, h, frames, opts, ref, white, face_m, back_m, motion_fra
 def _is_default(option, spec: dict) -> bool:
     """Whether a benchmark option renders as the preset ``spec`` does (spp, denoiser and its
     quality, sample seed, path depths)."""
+    from render.denoise import GUIDE_SPP
+
     spp, denoise, overrides, kw = option
-    if set(kw) - {"quality"}:
+    if set(kw) - {"quality", "guide_spp"} or (denoise != "off" and _guide_spp(kw) != GUIDE_SPP):
         return False
     eff = dict(_pinned(denoise, overrides, kw), spp=spp, denoise=denoise)
     return all(spec.get(k) == v for k, v in eff.items())

@@ -34,25 +34,28 @@ def _light(name, position, size_mm, radiance, target=(0.0, -40.0, 0.0)):
 
 
 _BASE = {
-    "width": 320, "height": 240, "spp": 16, "fps": 25.0,
+    "width": 320, "height": 240, "spp": 12, "fps": 25.0,
     # Sampler and emitter-sampling defaults from benchmarks/render_vs_cycles.py (head scene,
     # 160x120, RMSE vs a 1024-spp reference, llvm_ad_rgb, 2026-12-14): at 16 spp RMSE was
     # independent 0.052, stratified 0.022, ldsampler 0.019, multijitter 0.017 (0.016 with the
     # ambient's sampling weight at 0.1); CPU time to reach the independent sampler's 64-spp
     # error: multijitter 0.18-0.19x, stratified 0.28x.  multijitter also takes any spp
     # (stratified/ldsampler round to squares / powers of 2).  16 spp multijitter has lower
-    # error than 64 spp independent, hence spp 16.  Against Blender Cycles 3.4.1 (Debian, CPU,
+    # error than 64 spp independent, hence spp 16 (raw).  Denoised, 12 since 2026-12-23: see
+    # rr_depth below and docs/denoising.md.  Against Blender Cycles 3.4.1 (Debian, CPU,
     # same mesh/camera/lights, 2026-12-16, same benchmark, error relative to each renderer's
     # own 1024-spp reference): CPU time to reach Cycles' 64-spp RMSE was 0.43x Cycles' for
     # multijitter with the ambient weight 0.1 (the default), 0.55x with weight 1, 0.46x
     # stratified, 6.2x independent.
     "max_depth": 5, "sampler": "multijitter",
     # path depth at which Russian roulette starts ending paths of low throughput (Mitsuba's
-    # 'rr_depth'; its default 5 never fires at max_depth 5).  2, with the fast denoiser below, from
-    # benchmarks/temporal_noise.py (hero face, 320x240, 2026-12-23, docs/denoising.md): render_current
-    # CPU time 0.830 s/frame against 1.049 s (rr_depth 5, OIDN 'high'), FLIP vs 1024 spp 0.0280
-    # against 0.0262 (raw 16 spp: 0.0360), close-ups mouth/eye/cheek 0.0475/0.0480/0.0438 against
-    # 0.0464/0.0449/0.0436 (raw 16 spp: 0.0545/0.0515/0.0536) -- what it takes for the demo's time
+    # 'rr_depth'; its default 5 never fires at max_depth 5).  2, with 12 spp, the fast denoiser below
+    # and 2-spp guides, from benchmarks/temporal_noise.py (hero face, 320x240, 2026-12-23,
+    # docs/denoising.md): render_current CPU time 0.758 s/frame against 1.126 s for the default
+    # before (16 spp, rr_depth 5, OIDN 'high', 4-spp guides), FLIP vs 1024 spp 0.0310 against
+    # 0.0262, close-ups mouth/eye/cheek 0.0530/0.0497/0.0478 against 0.0464/0.0449/0.0436 -- each
+    # still below the raw 16-spp frames' (0.0360; 0.0545/0.0515/0.0536), without their flicker --
+    # what it takes for the demo to stay within 1.5x the time of the demo before the hero face
     "rr_depth": 2,
     "camera": {"distance_mm": 700.0, "focal_mm": 85.0, "target": [0.0, -38.0, 0.0], "height_mm": 0.0},
     "background": {"reflectance": [0.18, 0.18, 0.18], "distance_mm": 450.0, "size_mm": 4000.0},
