@@ -81,12 +81,24 @@ OPTIONS = {
     "oidn16-fast-rr2-guide2-fixed": (16, "oidn", {**_FIXED, "rr_depth": 2}, {"quality": "fast", "guide_spp": 2}),
     "oidn12-fast-rr2-fixed": (12, "oidn", {**_FIXED, "rr_depth": 2}, {"quality": "fast"}),
     "oidn12-fast-rr2-guide2-fixed": (12, "oidn", {**_FIXED, "rr_depth": 2}, {"quality": "fast", "guide_spp": 2}),
+    "oidn12-fast-guide2-fixed": (12, "oidn", _FIXED, {"quality": "fast", "guide_spp": 2}),
+    "oidn12-fast-rr4-guide2-fixed": (12, "oidn", {**_FIXED, "rr_depth": 4}, {"quality": "fast", "guide_spp": 2}),
+    "oidn10-fast-guide2-fixed": (10, "oidn", _FIXED, {"quality": "fast", "guide_spp": 2}),
+    "oidn12-guide2-fixed": (12, "oidn", _FIXED, {"guide_spp": 2}),
+    "oidn12-fast-d4-guide2-fixed": (12, "oidn", {**_FIXED, "max_depth": 4}, {"quality": "fast", "guide_spp": 2}),
+    "oidn9-fast-guide2-fixed": (9, "oidn", _FIXED, {"quality": "fast", "guide_spp": 2}),
+    "oidn12-fast-rr3-d4-guide2-fixed": (12, "oidn", {**_FIXED, "rr_depth": 3, "max_depth": 4},
+                                        {"quality": "fast", "guide_spp": 2}),
+    "oidn12-fast-d4-guide1-fixed": (12, "oidn", {**_FIXED, "max_depth": 4}, {"quality": "fast", "guide_spp": 1}),
     "oidn16-fast-rr2-d3-fixed": (16, "oidn", {**_FIXED, "rr_depth": 2, "max_depth": 3}, {"quality": "fast"}),
     "oidn16-fast-rr1-d4-fixed": (16, "oidn", {**_FIXED, "rr_depth": 1, "max_depth": 4}, {"quality": "fast"}),
 }
 FLIP_FRAMES = 4
 # close-up boxes (x0, y0, x1, y1) as fractions of the frame (perception preset, default face)
-CROPS = {"mouth": (0.36, 0.50, 0.64, 0.66), "eye": (0.26, 0.14, 0.44, 0.27), "cheek": (0.58, 0.34, 0.76, 0.50)}
+# ("brow" was called "eye" before 2026-12-23: on the hero face it holds the brow and upper lid; "eye" is
+# now the right eye's iris, pupil and lids)
+CROPS = {"mouth": (0.36, 0.50, 0.64, 0.66), "brow": (0.26, 0.14, 0.44, 0.27), "eye": (0.31, 0.24, 0.45, 0.35),
+         "cheek": (0.58, 0.34, 0.76, 0.50)}
 
 
 def load() -> tuple[float, float, float]:
@@ -240,7 +252,7 @@ def flip_crops(img, ref, white) -> dict:
 
 
 def contact_sheet(path: Path, images: dict, white: float, zoom: int = 4) -> None:
-    """Rows: crops (mouth, eye, cheek); columns: the given images (name -> linear (H, W, 3))."""
+    """Rows: crops (mouth, brow, eye, cheek); columns: the given images (name -> linear (H, W, 3))."""
     from render.regression import _write_png
 
     rows = []
@@ -372,7 +384,7 @@ def main(argv=None) -> int:
         sheet["reference"] = ref
         p = Path(a.crops) / f"denoise_closeups_{'_'.join(sheet)}.png"
         contact_sheet(p, sheet, white)
-        print(f"contact sheet (rows mouth, eye, cheek; columns {', '.join(sheet)}): {p}")
+        print(f"contact sheet (rows mouth, brow, eye, cheek; columns {', '.join(sheet)}): {p}")
     pores = None
     if a.pores:
         import tempfile

@@ -41,22 +41,26 @@ _BASE = {
     # ambient's sampling weight at 0.1); CPU time to reach the independent sampler's 64-spp
     # error: multijitter 0.18-0.19x, stratified 0.28x.  multijitter also takes any spp
     # (stratified/ldsampler round to squares / powers of 2).  16 spp multijitter has lower
-    # error than 64 spp independent, hence spp 16 (raw).  Denoised, 12 since 2026-12-23: see
-    # rr_depth below and docs/denoising.md.  Against Blender Cycles 3.4.1 (Debian, CPU,
+    # error than 64 spp independent, hence spp 16 (raw).  Denoised, 12 since 2026-12-23 (with
+    # max_depth 4, OIDN 'fast' and 1-spp guides: the demo within 1.5x the time of the demo before
+    # the hero face, benchmarks/demo_time.py; quality from benchmarks/temporal_noise.py,
+    # docs/denoising.md: FLIP vs 1024 spp 0.0310 against 0.0262 for 16 spp / depth 5 / 'high' /
+    # 4-spp guides and 0.0361 for raw 16-spp frames).  Against Blender Cycles 3.4.1 (Debian, CPU,
     # same mesh/camera/lights, 2026-12-16, same benchmark, error relative to each renderer's
     # own 1024-spp reference): CPU time to reach Cycles' 64-spp RMSE was 0.43x Cycles' for
     # multijitter with the ambient weight 0.1 (the default), 0.55x with weight 1, 0.46x
     # stratified, 6.2x independent.
-    "max_depth": 5, "sampler": "multijitter",
+    # max_depth 4 (5 until 2026-12-23): the camera ray and three bounces, what an iris behind the
+    # dielectric cornea needs (camera -> cornea -> iris -> cornea -> light); the 5th segment bought
+    # nothing measurable (benchmarks/temporal_noise.py, hero face, 12 spp + OIDN fast, 2026-12-23,
+    # docs/denoising.md: FLIP vs 1024 spp 0.0303 against 0.0302, close-ups within 0.001) for 4 % of
+    # the CPU time
+    "max_depth": 4, "sampler": "multijitter",
     # path depth at which Russian roulette starts ending paths of low throughput (Mitsuba's
-    # 'rr_depth'; its default 5 never fires at max_depth 5).  2, with 12 spp, the fast denoiser below
-    # and 2-spp guides, from benchmarks/temporal_noise.py (hero face, 320x240, 2026-12-23,
-    # docs/denoising.md): render_current CPU time 0.758 s/frame against 1.126 s for the default
-    # before (16 spp, rr_depth 5, OIDN 'high', 4-spp guides), FLIP vs 1024 spp 0.0310 against
-    # 0.0262, close-ups mouth/eye/cheek 0.0530/0.0497/0.0478 against 0.0464/0.0449/0.0436 -- each
-    # still below the raw 16-spp frames' (0.0360; 0.0545/0.0515/0.0536), without their flicker --
-    # what it takes for the demo to stay within 1.5x the time of the demo before the hero face
-    "rr_depth": 2,
+    # 'rr_depth', its default 5: off at max_depth 4).  Lower values end most paths through the
+    # eye's cornea at the dark iris (rr_depth 2: the iris close-up's FLIP 0.0853 against 0.0704,
+    # blotches the denoiser cannot remove), so roulette is not used to save time here
+    "rr_depth": 5,
     "camera": {"distance_mm": 700.0, "focal_mm": 85.0, "target": [0.0, -38.0, 0.0], "height_mm": 0.0},
     "background": {"reflectance": [0.18, 0.18, 0.18], "distance_mm": 450.0, "size_mm": 4000.0},
     "environment": 0.02,  # dim uniform ambient (room bounce), relative radiance
@@ -69,7 +73,7 @@ _BASE = {
     # 0.73 code values on the face, 0.25 on the backdrop (raw 16 spp: 5.53, 2.45), FLIP vs a
     # 1024-spp reference 0.0214 (raw 0.0357), 1.37x raw 16 spp's CPU time
     "denoise": "oidn",
-    # OIDN's network size ('high' | 'balanced' | 'fast'; see rr_depth above for what 'fast' costs)
+    # OIDN's network size ('high' | 'balanced' | 'fast'; see spp above for what 'fast' costs)
     "denoise_quality": "fast",
     # 'fixed': every frame is path traced with the same sample seed (FIXED_SEED), so the error
     # left after denoising is the same from frame to frame (no flicker; Blender Cycles'
