@@ -2,7 +2,10 @@
 
 ``register(subparsers)`` adds ``estimate`` with:
 
-* ``train --data DIR --out DIR [--holdout F] [--only face|head]``: train and write every shipped model;
+* ``train --data DIR --out DIR [--holdout F] [--only face|head] [--augment N]``: train and write every shipped
+  model (with N voice-changed copies of every utterance, default 3 where parselmouth is installed);
+* ``adapt --data DIR --out DIR [--models DIR] [--n N]``: the stored models with the default face model
+  fine-tuned on a new talker's recordings (:mod:`estimation.adapt`);
 * ``evaluate --data DIR --json OUT [--plots DIR] [--models DIR] [--holdout F | --test-split F]``: scores of
   the shipped (or ``--models``) models on every utterance of DIR (``--test-split F``: on its
   sha1 test part only) as JSON, no training, with the inner-lip closure checks where the
@@ -48,9 +51,15 @@ def cmd_train(args) -> int:
     from .head import HEAD_METHODS
 
     parts = {"all": ("face", "head", "emg"), "face": ("face",), "head": ("head",)}[args.only]
+    if args.augment is not None and args.augment < 0:
+        raise AvstimError(f"--augment {args.augment}: give the number of voice-changed copies (0: none)")
+    if args.augment:
+        from .voice import require_parselmouth
+
+        require_parselmouth()
     out = train_all(_data_dir(args.data), out_dir, holdout=args.holdout,
                     face_methods=FACE_METHODS if "face" in parts else (),
-                    head_methods=HEAD_METHODS if "head" in parts else ())
+                    head_methods=HEAD_METHODS if "head" in parts else (), augment=args.augment)
     emg_dir = Path(args.emg_data) if args.emg_data else Path(args.data).parent / "grid_s1_emg"
     if "emg" in parts and (args.emg_data or emg_dir.is_dir()):
         from .emg.train import train_all_emg
@@ -59,6 +68,24 @@ def cmd_train(args) -> int:
     for name, path in out.items():
         log.info("wrote %s: %s", name, path)
     print("\n".join(str(p) for p in out.values()))
+    return 0
+
+
+def cmd_adapt(args) -> int:
+    from .adapt import adapt_all
+
+    out_dir = Path(args.out)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise AvstimError(f"--out {out_dir}: exists and is not a folder; pass a folder for the adapted models")
+    check_output_file(out_dir / "models.npz", "--out")
+    if args.models is not None and not Path(args.models).is_dir():
+        raise AvstimError(f"--models {args.models}: not a folder; pass a folder of trained models "
+                          "(or leave it out to adapt the shipped ones)")
+    if args.n is not None and args.n < 1:
+        raise AvstimError(f"--n {args.n}: give a positive number of utterances")
+    out = adapt_all(_data_dir(args.data), out_dir, models_dir=args.models, n_utterances=args.n)
+    print("\n".join(str(p) for p in out.values()))
+    print(f"adapted models in {out_dir} (use them with: avstim estimate run --models {out_dir} ...)")
     return 0
 
 
@@ -106,7 +133,8 @@ def cmd_run(args) -> int:
         raise AvstimError(f"--out {out}: track files are .npz; pass a path ending in .npz")
     check_output_file(out, "--out", example="track.npz")
     fps = positive_fps(args.fps, "--fps")
-    wrong = (["--face-method", "--head-method", "--head-seed", "--eyes", "--eye-seed", "--scene", "--rest"] if args.emg
+    wrong = (["--face-method", "--head-method", "--head-seed", "--eyes", "--eye-seed", "--scene", "--rest", "--models"]
+             if args.emg
              else ["--emg-method"])
     wrong = [o for o in wrong if getattr(args, o[2:].replace("-", "_")) is not None]
     if wrong:
@@ -129,7 +157,10 @@ def cmd_run(args) -> int:
                 raise AvstimError(f"--scene {args.scene!r} is not known; valid: {', '.join(sorted(presets.PRESETS))}")
         audio, sr = load_audio(args.audio)
         eyes = args.eyes or "speech"
+        if args.models is not None and not Path(args.models).is_dir():
+            raise AvstimError(f"--models {args.models}: not a folder; pass a folder of trained models")
         track = estimate_track(audio, sr, fps=25.0 if fps is None else fps, face_method=args.face_method,
+                               models_dir=args.models,
                                head_method=args.head_method, source=str(args.audio), head_seed=args.head_seed or 0,
                                eyes=None if eyes == "none" else eyes, eye_seed=args.eye_seed or 0,
                                scene=args.scene or "perception", rest=(args.rest or "pauses") == "pauses")
@@ -145,7 +176,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     from .head import HEAD_METHODS
 
     p = subparsers.add_parser("estimate", help="estimate face tracks from speech; train/evaluate the estimators")
-    sub = p.add_subparsers(dest="estimate_command", metavar="{train,evaluate,run,evaluate-emg,train-emg,run-emg}")
+    sub = p.add_subparsers(dest="estimate_command",
+                           metavar="{train,adapt,evaluate,run,evaluate-emg,train-emg,run-emg}")
     sub.required = True
 
     t = sub.add_parser("train", help="train every shipped model from a recording folder")
@@ -158,7 +190,17 @@ def register(subparsers) -> argparse.ArgumentParser:
                         "(default all, EMG models included)")
     t.add_argument("--emg-data", default=None,
                    help="EMG recording folder for the EMG models (default: DATA/../grid_s1_emg when it exists)")
+    t.add_argument("--augment", type=int, default=None,
+                   help="voice-changed copies of every training utterance (Praat 'Change gender', needs parselmouth; "
+                        "default 3 where it is installed, 0: none)")
     t.set_defaults(func=cmd_train)
+
+    a = sub.add_parser("adapt", help="fine-tune the shipped face models on a new talker's recording folder")
+    a.add_argument("--data", required=True, help="the new talker's recording folder (as for train)")
+    a.add_argument("--out", required=True, help="output folder: the whole model set, the default face model adapted")
+    a.add_argument("--models", default=None, help="models to adapt (default: the shipped ones)")
+    a.add_argument("--n", type=int, default=None, help="use the first N utterances of --data (default all)")
+    a.set_defaults(func=cmd_adapt)
 
     e = sub.add_parser("evaluate", help="score the shipped models on a recording folder (JSON)")
     e.add_argument("--data", required=True, help="recording folder (manifest.json, <id>.flac, <id>.npz)")
@@ -182,6 +224,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     r.add_argument("--emg-method", default=None, choices=EMG_METHODS,
                    help=f"EMG estimator (default {DEFAULT_EMG_METHOD})")
     r.add_argument("--face-method", default=None, choices=FACE_METHODS, help="face estimator")
+    r.add_argument("--models", default=None, help="model folder (default: the shipped models; e.g. from 'adapt')")
     r.add_argument("--head-method", default=None, choices=HEAD_METHODS, help="head estimator")
     r.add_argument("--head-seed", type=int, default=None,
                    help="seed of the head motion's random residual (default 0; same seed, same motion)")

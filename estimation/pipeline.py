@@ -29,6 +29,7 @@ from .head import head_features
 from .models import load_closure_model, load_face_model, load_head_model, load_pca, pca_rest
 from .spectral import DEFAULT_MEL, log_mel_features
 from .track import FaceTrack
+from .voice import voice_meta
 
 log = logging.getLogger(__name__)
 
@@ -92,7 +93,7 @@ def estimate_track(audio: np.ndarray, sample_rate: float, *, fps: float = 25.0, 
                      marker_names=names,
                      source=_track_source(src, face_method, head_method, head, head_seed, closer, eyes, rest),
                      rest=pca_rest(pca), eye_state=None if eye is None else eye.state,
-                     meta={"eyes": eye.meta} if eye is not None else {})
+                     meta={**({"eyes": eye.meta} if eye is not None else {}), **voice_meta(audio, rate, f0, pca, src)})
 
 
 def _checked_audio(audio, sample_rate, fps, head_seed, source: str) -> np.ndarray:

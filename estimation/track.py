@@ -143,7 +143,9 @@ class FaceTrack:
             | ({"rest": self.rest} if self.rest is not None else {})
             | ({"eye_state": self.eye_state, "eye_state_names": np.array(EYE_STATE_NAMES),
                 "eye_state_meta": np.array(json.dumps(self.meta.get("eyes", {}), sort_keys=True))}
-               if self.eye_state is not None else {}))
+               if self.eye_state is not None else {})
+            | ({"voice_meta": np.array(json.dumps(self.meta["voice"], sort_keys=True))}
+               if self.meta.get("voice") else {}))
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "FaceTrack":
@@ -181,7 +183,18 @@ class FaceTrack:
                 source=str(data.get("source", "")),
                 rest=data.get("rest"),
                 eye_state=eyes,
-                meta={"eyes": eye_meta} if eyes is not None else {},
+                meta=({"eyes": eye_meta} if eyes is not None else {}) | _voice_meta(path, data),
             )
         except AvstimError as exc:
             raise AvstimError(str(exc).replace("face track:", f"{path}:", 1)) from None
+
+
+def _voice_meta(path: Path, data: dict) -> dict:
+    """``{"voice": ...}`` from a track file's ``voice_meta`` (JSON, :func:`estimation.voice.voice_report`), or {}."""
+    if "voice_meta" not in data:
+        return {}
+    try:
+        return {"voice": json.loads(str(data["voice_meta"]))}
+    except ValueError:
+        raise AvstimError(f"{path}: field 'voice_meta' is not JSON; remake the track with "
+                          "'avstim estimate run'") from None

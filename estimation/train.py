@@ -159,6 +159,8 @@ class Utterance:
     mel: np.ndarray | None = None  # (T, 160) log mel energies
     word_labels: tuple[str, ...] = ()  # (N,) alignment labels (incl. 'sil'), if the recording has them
     word_times: np.ndarray | None = None  # (N, 2) start, end (s)
+    audio_path: str = ""  # the recording's audio file
+    voice: tuple | None = None  # (formant ratio, pitch median Hz, pitch range) of a voice-changed copy
 
     def inputs(self, kind: str) -> np.ndarray:
         """Face-model inputs of ``kind`` (see :func:`estimation.face.face_inputs`)."""
@@ -196,12 +198,23 @@ class Dataset:
         return Dataset([u for u in self.utterances if u.id in keep], self.marker_names, self.fps, self.meta)
 
 
-def load_utterance(data_dir, uid: str) -> tuple[Utterance, tuple[str, ...], float]:
+def speech_inputs(audio: np.ndarray, sr: float, times: np.ndarray):
+    """(features (T, 11), log mel (T, 160), F0 (T,)) of mono ``audio`` at ``sr`` Hz for frame ``times`` (T,) s,
+    with the shipped settings (:func:`feature_meta`)."""
+    feats = acoustic_features(audio, sr, times, window_s=WINDOW_S, order=LPC_ORDER)
+    mel = log_mel_features(audio, sr, times, **DEFAULT_MEL)
+    f0 = extract_f0(audio, sr, times, fmin=F0_RANGE[0], fmax=F0_RANGE[1])
+    return feats, mel, f0
+
+
+def load_utterance(data_dir, uid: str, *, voice: tuple | None = None) -> tuple[Utterance, tuple[str, ...], float]:
     """One recording: ``<uid>.npz`` (motion) + ``<uid>.flac`` (audio) of ``data_dir``.
 
     Frames whose markers or head pose hold NaN/inf are marked invalid (masked in
     training and scoring).  Raises :class:`AvstimError` for missing fields, arrays
-    whose frame counts disagree, or audio much shorter than the motion.
+    whose frame counts disagree, or audio much shorter than the motion.  ``voice``
+    (formant ratio, pitch median Hz (0: keep), pitch range) changes the audio's voice first
+    (:func:`estimation.voice.change_gender`, needs parselmouth); the motion stays the recording's.
     """
     data_dir = Path(data_dir)
     npz = data_dir / f"{uid}.npz"
@@ -266,20 +279,25 @@ def load_utterance(data_dir, uid: str) -> tuple[Utterance, tuple[str, ...], floa
                           f"({(T - 1) / fps:.3f} s); audio and motion must cover the same time - trim the motion "
                           "or supply the full recording")
     warn_clipping(audio, str(flac))
-    times = np.arange(T) / fps
-    feats = acoustic_features(audio, sr, times, window_s=WINDOW_S, order=LPC_ORDER)
-    mel = log_mel_features(audio, sr, times, **DEFAULT_MEL)
-    f0 = extract_f0(audio, sr, times, fmin=F0_RANGE[0], fmax=F0_RANGE[1])
-    return Utterance(uid, feats, f0, markers, pose, valid, mel, words, word_times), names, fps
+    if voice is not None:
+        from .voice import change_gender
+
+        audio = change_gender(audio, sr, *voice)
+    feats, mel, f0 = speech_inputs(audio, sr, np.arange(T) / fps)
+    return Utterance(uid, feats, f0, markers, pose, valid, mel, words, word_times, str(flac), voice), names, fps
 
 
-def load_dataset(data_dir, ids=None, *, progress: bool = True) -> Dataset:
-    """Features + targets for ``ids`` (default: all in the manifest)."""
+def load_dataset(data_dir, ids=None, *, progress: bool = True, augment: int = 0, seed: int = 0) -> Dataset:
+    """Features + targets for ``ids`` (default: all in the manifest).
+
+    ``augment`` > 0 adds that many voice-changed copies of every utterance (:func:`voice_copies`, ids
+    ``<id>~voice<k>``, after the originals); ``meta["augment"]`` then says how they were made."""
     from tqdm import tqdm
 
     ids = list_ids(data_dir) if ids is None else list(ids)
-    utts, names, fps = [], None, None
-    for uid in tqdm(ids, desc="features", unit="utt", disable=not progress, leave=False):
+    utts, copies, names, fps = [], [], None, None
+    for uid in tqdm(ids, desc="features" + (f" (+{augment} voices)" if augment else ""), unit="utt",
+                    disable=not progress, leave=False):
         u, n, f = load_utterance(data_dir, uid)
         if names is None:
             names, fps = n, f
@@ -287,7 +305,37 @@ def load_dataset(data_dir, ids=None, *, progress: bool = True) -> Dataset:
             raise AvstimError(f"{Path(data_dir) / (uid + '.npz')}: marker layout/fps differs from the first "
                               "utterance; one folder must hold one speaker's layout")
         utts.append(u)
-    return Dataset(utts, names, fps, {"data_dir": str(data_dir)})
+        if augment:
+            copies.extend(voice_copies(u, augment, seed=seed, fps=f))
+    meta = {"data_dir": str(data_dir)}
+    if augment:
+        from .voice import AUGMENT_FORMANT, AUGMENT_PITCH_HZ, AUGMENT_RANGE
+
+        meta["augment"] = {"copies": int(augment), "seed": int(seed), "formant_ratio": list(AUGMENT_FORMANT),
+                           "pitch_median_hz": list(AUGMENT_PITCH_HZ), "pitch_range": list(AUGMENT_RANGE),
+                           "method": "Praat 'Change gender' (parselmouth), uniform in log ratio / log pitch"}
+        log.info("%s: %d utterances + %d voice-changed copies", data_dir, len(utts), len(copies))
+    return Dataset(utts + copies, names, fps, meta)
+
+
+def voice_copies(u: Utterance, n: int, *, seed: int = 0, fps: float = 25.0) -> list[Utterance]:
+    """``n`` copies of utterance ``u`` whose audio (``u.audio_path``) is voice-changed
+    (:func:`estimation.voice.change_gender`) to voices drawn by :func:`estimation.voice.random_voice` from a
+    generator seeded by ``seed`` and the utterance id (the same copies on every run); the motion is ``u``'s."""
+    import dataclasses
+    import zlib
+
+    from .voice import change_gender, random_voice
+
+    rng = np.random.default_rng([int(seed), zlib.crc32(u.id.encode())])
+    audio, sr = load_audio(u.audio_path, target_rate=SAMPLE_RATE)
+    times = np.arange(u.markers.shape[0]) / fps
+    out = []
+    for k in range(int(n)):
+        v = random_voice(rng)
+        feats, mel, f0 = speech_inputs(change_gender(audio, sr, *v), sr, times)
+        out.append(dataclasses.replace(u, id=f"{u.id}~voice{k}", features=feats, mel=mel, f0=f0, voice=v))
+    return out
 
 
 def inner_indices(names) -> tuple[int, ...]:
@@ -454,25 +502,47 @@ def train_models(ds: Dataset, *, face_methods=FACE_METHODS, head_methods=HEAD_ME
     return models
 
 
+AUGMENT_COPIES = 3  # voice-changed copies of every training utterance (estimate train --augment)
+
+
+def default_augment() -> int:
+    """:data:`AUGMENT_COPIES` where parselmouth is installed, else 0 with a warning saying how to get it."""
+    try:
+        import parselmouth  # noqa: F401
+    except ImportError:
+        log.warning("parselmouth is not installed: training without voice augmentation (the models will hold up "
+                    "less well for other voices); pip install 'avstim[voice]' to train the shipped models")
+        return 0
+    return AUGMENT_COPIES
+
+
 def train_all(data_dir, out_dir, *, holdout: float = 0.0, face_methods=FACE_METHODS,
-              head_methods=HEAD_METHODS, progress: bool = True) -> dict[str, Path]:
+              head_methods=HEAD_METHODS, progress: bool = True, augment: int | None = None,
+              seed: int = 0) -> dict[str, Path]:
     """Train every shipped model on ``data_dir`` and write them to ``out_dir``.
 
     ``holdout`` > 0 leaves out the last fraction of the sha1-sorted ids (see
-    :func:`split_ids`); the default 0 trains on all utterances.  Returns name -> path.
+    :func:`split_ids`); the default 0 trains on all utterances.  ``augment`` voice-changed copies
+    of every training utterance are added (:func:`load_dataset`; default :func:`default_augment`:
+    :data:`AUGMENT_COPIES` with parselmouth installed); the face PCA's ``meta["voice"]`` stores the
+    training talker's voice (:func:`estimation.voice.training_profile`) for the run-time report.
+    Returns name -> path.
     """
     ids = list_ids(data_dir)
     train_ids, _ = split_ids(ids, holdout)
-    ds = load_dataset(data_dir, train_ids, progress=progress)
+    augment = default_augment() if augment is None else int(augment)
+    ds = load_dataset(data_dir, train_ids, progress=progress, augment=augment, seed=seed)
     models = train_models(ds, face_methods=face_methods, head_methods=head_methods, progress=progress)
-    meta = {**feature_meta(), "fps": ds.fps, "n_utterances": len(ds.utterances),
-            "marker_names": list(ds.marker_names), "data": Path(data_dir).name, "holdout": holdout}
+    originals = [u for u in ds.utterances if u.voice is None]
+    meta = {**feature_meta(), "fps": ds.fps, "n_utterances": len(originals),
+            "marker_names": list(ds.marker_names), "data": Path(data_dir).name, "holdout": holdout,
+            "augment": ds.meta.get("augment")}
     out = {}
     if face_methods:  # the PCA and closure head belong to the face models
         lips = INNER_GAP_MARKERS if has_inner_lips(ds.marker_names) else LIP_MARKERS
         rest = rest_shape([u.markers for u in ds.utterances], [u.valid for u in ds.utterances], ds.marker_names,
                           models["pca"].mean_, lips=lips)
-        pca_meta = dict(meta)
+        pca_meta = {**meta, "voice": _voice_profile(originals, ds.meta.get("augment"))}
         if rest is not None:
             pca_meta["rest_markers"] = rest.tolist()
             pca_meta["rest_rule"] = f"mean of the frames with the lowest {REST_QUANTILE:.0%} lip aperture {lips}"
@@ -491,6 +561,14 @@ def train_all(data_dir, out_dir, *, holdout: float = 0.0, face_methods=FACE_METH
     for m, est in models["head"].items():
         out[f"head_{m}"] = save_model(est, head_model_path(m, out_dir), meta={**meta, "method": m})
     return out
+
+
+def _voice_profile(utts: list[Utterance], augment: dict | None) -> dict:
+    """:func:`estimation.voice.training_profile` of the original (not voice-changed) training utterances."""
+    from .voice import ltas, training_profile
+
+    spectra = [ltas(load_audio(u.audio_path, target_rate=SAMPLE_RATE)[0], SAMPLE_RATE) for u in utts if u.audio_path]
+    return training_profile(spectra, [u.f0 for u in utts], augment)
 
 
 def _pooled_r(pairs) -> float:

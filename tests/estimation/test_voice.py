@@ -1,0 +1,147 @@
+"""Voice changes, VTLN normalisation, the voice-distance report and adaptation (issue 17, items 1-2)."""
+
+import json
+import logging
+
+import numpy as np
+import pytest
+
+from estimation import voice as V
+from render.errors import AvstimError
+
+SR = 16000
+
+
+def _vowels(formants_scale=1.0, f0=120.0, seconds=2.0, seed=0):
+    """A synthetic talker: a glottal pulse train (F0 with a slow vibrato) through a cascade of resonators at
+    formant sets of three vowels in turn, every formant and bandwidth scaled by ``formants_scale``."""
+    from scipy.signal import lfilter
+
+    rng = np.random.default_rng(seed)
+    n = int(seconds * SR)
+    t = np.arange(n) / SR
+    phase = np.cumsum(f0 * (1 + 0.05 * np.sin(2 * np.pi * 3 * t)) / SR)
+    src = np.diff(np.floor(phase), prepend=0.0) + 0.01 * rng.standard_normal(n)
+    vowels = [(700, 1220, 2600, 3400), (300, 2300, 3000, 3700), (500, 900, 2400, 3300)]
+    seg = n // len(vowels)
+    out = np.zeros(n)
+    for k, fs in enumerate(vowels):
+        x = src[k * seg:(k + 1) * seg]
+        for f in fs:
+            f, bw = f * formants_scale, 80.0 * formants_scale
+            r = np.exp(-np.pi * bw / SR)
+            x = lfilter([1 - r], [1, -2 * r * np.cos(2 * np.pi * f / SR), r * r], x)
+        out[k * seg:(k + 1) * seg] = x
+    return 0.5 * out / np.max(np.abs(out))
+
+
+def test_warp_factor_finds_a_formant_shift_and_the_warp_undoes_it():
+    """Normalisation invariance: a synthetic voice with every formant x1.15 is estimated at ~1.15 (and x0.9
+    at ~0.9) against the unshifted one, and the VTLN-warped log mel energies of the shifted voice lie much
+    closer to the unshifted voice's than the unwarped ones."""
+    ref_audio = _vowels(1.0)
+    ref = V.ltas(ref_audio, SR)
+    times = np.arange(10, 40) / 25.0
+    m_ref = V.warped_log_mel(ref_audio, SR, times, 1.0)
+    for scale in (1.15, 0.9):
+        shifted = _vowels(scale, f0=120.0 * scale)
+        alpha = V.warp_factor(V.ltas(shifted, SR), ref, prior=0.0)
+        assert alpha == pytest.approx(scale, rel=0.03)
+        c = (lambda m: m - m.mean(axis=0))
+        raw = np.mean((c(V.warped_log_mel(shifted, SR, times, 1.0)) - c(m_ref)) ** 2)
+        warped = np.mean((c(V.warped_log_mel(shifted, SR, times, alpha)) - c(m_ref)) ** 2)
+        assert warped < 0.6 * raw
+    assert V.warp_factor(ref, ref) == pytest.approx(1.0, abs=1e-3)
+
+
+def test_warp_frequency_is_monotone_and_keeps_the_band():
+    f = np.linspace(0, 8000, 801)
+    for a in (0.8, 1.0, 1.2):
+        g = V.warp_frequency(f, a, 8000.0)
+        assert np.all(np.diff(g) > 0) and g[0] == 0 and g[-1] == pytest.approx(8000.0)
+        assert g[100] == pytest.approx(f[100] / a)
+    feats = np.column_stack([np.tile(np.linspace(0.3, 2.8, 10), (4, 1)), [-3.0, -3.0, np.log(V.RMS_FLOOR), -2.0]])
+    w = V.warp_lsp(feats, 1.2)
+    assert np.all(w[[0, 1, 3], :10] < feats[[0, 1, 3], :10]) and np.array_equal(w[2], feats[2])
+    assert np.array_equal(w[:, 10], feats[:, 10]) and np.all(np.diff(w[:, :10], axis=1) > 0)
+
+
+def test_change_gender_keeps_the_duration_and_sets_the_pitch():
+    pytest.importorskip("parselmouth")
+    from estimation.f0 import extract_f0
+
+    x = _vowels(1.0, f0=110.0)
+    y = V.change_gender(x, SR, 1.15, 200.0)
+    assert y.shape == x.shape and np.max(np.abs(y)) == pytest.approx(np.max(np.abs(x)))
+    times = np.arange(5, 45) / 25.0
+    assert V.median_f0(extract_f0(y, SR, times)) == pytest.approx(200.0, rel=0.08)
+    assert V.warp_factor(V.ltas(y, SR), V.ltas(x, SR)) == pytest.approx(1.15, rel=0.06)
+
+
+@pytest.mark.parametrize("call, match", [
+    (lambda: V.change_gender(np.zeros(100), SR, 1.1), "at least 0.1 s"),
+    (lambda: V.change_gender(np.zeros((SR, 2)), SR, 1.1), r"expected mono \(N,\)"),
+    (lambda: V.change_gender(np.zeros(SR), SR, 3.0), "ratio in"),
+    (lambda: V.warp_factor(np.zeros(10), np.zeros(11)), "expected matching"),
+    (lambda: V.ltas(np.zeros((10, 2)), SR), "expected mono"),
+    (lambda: V.warp_lsp(np.zeros(5), 1.1), r"expected \(T, p \+ 1\)"),
+    (lambda: V.training_profile([None], [np.zeros(3)]), "no utterance with enough"),
+])
+def test_bad_input_is_one_clear_error(call, match):
+    if "change_gender" in match or "ratio" in match or "0.1 s" in match:
+        pytest.importorskip("parselmouth")
+    with pytest.raises(AvstimError, match=match):
+        call()
+
+
+def test_voice_report_flags_a_voice_outside_the_trained_range(caplog):
+    """The profile of one synthetic talker covers its own voice; a voice with formants x1.3 and F0 x2 lies
+    outside (a warning naming the file and the adapt command); models without a profile report nothing."""
+    talker = [_vowels(1.0, seed=s) for s in range(3)]
+    prof = V.training_profile([V.ltas(a, SR) for a in talker], [np.full(50, 120.0)] * 3)
+    json.dumps(prof)  # stored in the model file's JSON meta
+    own = V.voice_report(_vowels(1.0, seed=7), SR, np.full(50, 120.0), prof, "own.wav")
+    assert not own["outside"] and own["distance_octaves"] == {"formant": 0.0, "f0": 0.0}
+    with caplog.at_level(logging.WARNING, logger="estimation.voice"):
+        far = V.voice_report(_vowels(1.3, f0=156.0), SR, np.full(50, 240.0), prof, "child.wav")
+    assert far["outside"] and far["formant_ratio"] > 1.15 and far["distance_octaves"]["f0"] > 0.9
+    assert "child.wav" in caplog.text and "estimate adapt" in caplog.text
+    aug = V.training_profile([V.ltas(a, SR) for a in talker], [np.full(50, 120.0)] * 3,
+                             {"formant_ratio": [0.85, 1.25], "pitch_median_hz": [80.0, 260.0]})
+    assert not V.voice_report(_vowels(1.2, f0=200.0), SR, np.full(50, 200.0), aug, "f.wav")["outside"]
+    assert V.voice_report(talker[0], SR, np.full(50, 120.0), None) == {}
+
+
+def test_track_carries_the_voice_report(tmp_path):
+    from estimation.track import FaceTrack
+
+    T, K, M = 5, 2, 3
+    rep = {"f0_median_hz": 210.0, "formant_ratio": 1.18, "outside": False}
+    tr = FaceTrack(fps=25.0, face_pcs=np.zeros((T, K)), head_pose=np.zeros((T, 6)), pca_mean=np.zeros((M, 3)),
+                   pca_basis=np.zeros((K, M, 3)), marker_names=("a", "b", "c"), meta={"voice": rep})
+    back = FaceTrack.load(tr.save(tmp_path / "t.npz"))
+    assert back.meta["voice"] == rep
+    tr.meta = {}
+    assert "voice" not in FaceTrack.load(tr.save(tmp_path / "u.npz")).meta
+
+
+def test_trained_models_store_the_voice_and_tracks_report_it(make_recording, arctic, tmp_path):
+    """train_all with voice augmentation writes the talker's voice profile into the face PCA; a track estimated
+    with those models reports the input's median F0 and formant ratio in its meta."""
+    pytest.importorskip("parselmouth")
+    from estimation.audio import load_audio
+    from estimation.models import load_pca
+    from estimation.pipeline import estimate_track
+    from estimation.train import train_all
+
+    d = make_recording(n_utt=3, seconds=1.6)
+    out = tmp_path / "models"
+    train_all(d, out, face_methods=("linear",), head_methods=("linear",), progress=False, augment=1)
+    meta = load_pca(models_dir=out).meta
+    assert meta["augment"]["copies"] == 1 and meta["n_utterances"] == 3
+    assert meta["voice"]["augmented"] and len(meta["voice"]["ltas_reference"]) == V.LTAS_GRID_HZ.shape[0]
+    x, sr = load_audio(arctic)
+    tr = estimate_track(x[: int(1.6 * sr)], sr, face_method="linear", head_method="linear", models_dir=out,
+                        eyes=None)
+    rep = tr.meta["voice"]
+    assert 60 < rep["f0_median_hz"] < 300 and 0.8 <= rep["formant_ratio"] <= 1.35 and rep["outside"] is False
