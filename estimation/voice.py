@@ -243,7 +243,8 @@ def training_profile(spectra, f0s, augment: dict | None = None) -> dict:
     skipped); f0s : their F0 tracks (T_i,) Hz; augment : ``Dataset.meta["augment"]`` when the training had
     voice-changed copies.  Holds the reference LTAS (their mean), the 5/50/95th percentiles of the
     utterances' median F0 and of their own :func:`warp_factor` against the reference (the estimate's scatter
-    on the talker), and the ranges the models cover: the talker's percentiles, widened by the augmentation's."""
+    on the talker), and the ranges the models cover: the talker's 5-95th percentiles, widened to the
+    augmentation's formant ratios and pitch medians."""
     spectra = [np.asarray(s, dtype=np.float64) for s in spectra if s is not None]
     if not spectra:
         raise AvstimError("training_profile: no utterance with enough non-silent frames for a spectrum")
@@ -254,9 +255,8 @@ def training_profile(spectra, f0s, augment: dict | None = None) -> dict:
     fr = np.percentile(alphas, q)
     f0q = np.percentile(meds, q) if meds.size else np.array([np.nan] * 3)
     cover_fr, cover_f0 = [float(fr[0]), float(fr[2])], [float(f0q[0]), float(f0q[2])]
-    if augment:
-        lo, hi = augment["formant_ratio"]
-        cover_fr = [min(cover_fr[0], cover_fr[0] * lo), max(cover_fr[1], cover_fr[1] * hi)]
+    if augment:  # the talker's own voice estimates at ~1 (its reference), so the augmentation's ratios are the range
+        cover_fr = [min(cover_fr[0], augment["formant_ratio"][0]), max(cover_fr[1], augment["formant_ratio"][1])]
         cover_f0 = [min(cover_f0[0], augment["pitch_median_hz"][0]), max(cover_f0[1], augment["pitch_median_hz"][1])]
     return {"ltas_reference": ref.round(5).tolist(), "ltas_grid": {"start_hz": float(LTAS_GRID_HZ[0]),
                                                                    "step_octave": LTAS_STEP_OCT,

@@ -35,6 +35,10 @@ def _vowels(formants_scale=1.0, f0=120.0, seconds=2.0, seed=0):
     return 0.5 * out / np.max(np.abs(out))
 
 
+def _centred(m):
+    return m - m.mean(axis=0)
+
+
 def test_warp_factor_finds_a_formant_shift_and_the_warp_undoes_it():
     """Normalisation invariance: a synthetic voice with every formant x1.15 is estimated at ~1.15 (and x0.9
     at ~0.9) against the unshifted one, and the VTLN-warped log mel energies of the shifted voice lie much
@@ -47,9 +51,8 @@ def test_warp_factor_finds_a_formant_shift_and_the_warp_undoes_it():
         shifted = _vowels(scale, f0=120.0 * scale)
         alpha = V.warp_factor(V.ltas(shifted, SR), ref, prior=0.0)
         assert alpha == pytest.approx(scale, rel=0.03)
-        c = (lambda m: m - m.mean(axis=0))
-        raw = np.mean((c(V.warped_log_mel(shifted, SR, times, 1.0)) - c(m_ref)) ** 2)
-        warped = np.mean((c(V.warped_log_mel(shifted, SR, times, alpha)) - c(m_ref)) ** 2)
+        raw = np.mean((_centred(V.warped_log_mel(shifted, SR, times, 1.0)) - _centred(m_ref)) ** 2)
+        warped = np.mean((_centred(V.warped_log_mel(shifted, SR, times, alpha)) - _centred(m_ref)) ** 2)
         assert warped < 0.6 * raw
     assert V.warp_factor(ref, ref) == pytest.approx(1.0, abs=1e-3)
 
@@ -145,3 +148,63 @@ def test_trained_models_store_the_voice_and_tracks_report_it(make_recording, arc
                         eyes=None)
     rep = tr.meta["voice"]
     assert 60 < rep["f0_median_hz"] < 300 and 0.8 <= rep["formant_ratio"] <= 1.35 and rep["outside"] is False
+
+
+def test_adapt_on_25_utterances_of_a_new_voice_beats_the_unadapted_model(grid_dir, tmp_path):
+    """A "new talker": GRID s1 with a child-like voice (Praat, formants x1.3, pitch 250 Hz, beyond the
+    augmentation's range).  Fine-tuning the shipped models on 25 of its utterances raises r_T on 15 others
+    above the shipped models' own; adapt_all writes a complete set that estimates tracks."""
+    pytest.importorskip("parselmouth")
+    from estimation.adapt import adapt_models
+    from estimation.models import MODELS_DIR
+    from estimation.train import Dataset, list_ids, load_models, load_utterance, score_models
+
+    voice = (1.3, 250.0, 1.0)
+    utts, names, fps = [], None, None
+    for uid in list_ids(grid_dir)[:40]:
+        u, names, fps = load_utterance(grid_dir, uid, voice=voice)
+        utts.append(u)
+    adapt_set, test_set = Dataset(utts[:25], names, fps), Dataset(utts[25:], names, fps)
+    shipped = load_models(face_methods=("context-mlp",), head_methods=())
+    before = score_models(test_set, shipped)["methods"]["context-mlp"]["r_T_without_closure"]
+    ad = adapt_models(adapt_set, MODELS_DIR)
+    after = score_models(test_set, {**shipped, "face": ad["face"], "closure": ad["closure"]})
+    r_after = after["methods"]["context-mlp"]["r_T_without_closure"]
+    assert r_after > before + 0.005, (before, r_after)
+    assert ad["closure"] is not None and max(ad["face"]["context-mlp"].adapt_epochs_) > 0
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["train", "--data", "{d}", "--out", "{o}", "--augment", "-1"], "--augment -1: give the number"),
+    (["adapt", "--data", "{d}", "--out", "{o}", "--n", "0"], "--n 0: give a positive number"),
+    (["adapt", "--data", "{d}", "--out", "{o}", "--models", "{d}/none"], "--models .*none: not a folder"),
+    (["adapt", "--data", "{d}/none", "--out", "{o}"], "--data .*none: not a folder"),
+    (["run", "--audio", "x.wav", "--out", "{o}/t.npz", "--models", "{d}/none"], "--models .*none: not a folder"),
+])
+def test_train_adapt_run_options_are_checked_before_any_work(tmp_path, argv, match):
+    import argparse
+
+    from estimation.cli import register
+
+    p = argparse.ArgumentParser(prog="avstim")
+    register(p.add_subparsers(dest="command"))
+    (tmp_path / "o").mkdir()
+    a = p.parse_args(["estimate"] + [s.format(d=tmp_path, o=tmp_path / "o") for s in argv])
+    if argv[0] == "run":
+        import shutil
+
+        from scans import assets
+
+        shutil.copy(assets.arctic_audio(), tmp_path / "x.wav")
+        a.audio = str(tmp_path / "x.wav")
+    with pytest.raises(AvstimError, match=match):
+        a.func(a)
+    assert list((tmp_path / "o").iterdir()) == []
+
+
+def test_adapt_refuses_to_overwrite_the_models_it_adapts(make_recording):
+    from estimation.adapt import adapt_all
+    from estimation.models import MODELS_DIR
+
+    with pytest.raises(AvstimError, match="is the folder of the models being adapted"):
+        adapt_all(make_recording(n_utt=2), MODELS_DIR)
