@@ -16,9 +16,10 @@ default pipeline (closure head + rest in pauses), the mouth numbers of
 baseline's, measured in the same run.  The voice report (:func:`estimation.voice.voice_report`) of every
 held-out utterance and voice gives the share flagged ``outside``.
 
-``--adapt``: a "new talker" is the female voice (1.18/210) of the training-split utterances; the last
-models folder is adapted (:func:`estimation.adapt.adapt_models`) on the first N of them and scored on the
-held-out utterances in that voice (the learning curve; N = 0 is the unadapted model).
+``--adapt``: a "new talker" is a voice of the training-split utterances (``--adapt-voice``, default the
+child-like one, outside what the augmented models cover); the last models folder is adapted
+(:func:`estimation.adapt.adapt_models`) on the first N of them and scored on the held-out utterances in that
+voice (the learning curve; N = 0 is the unadapted model).
 """
 
 import argparse
@@ -97,12 +98,11 @@ def report_shares(models, audio):
     return out
 
 
-def learning_curve(models_dir, data, train_ids, test_ds, ns):
+def learning_curve(models_dir, data, train_ids, test_ds, ns, voice):
     from estimation.adapt import adapt_models
 
-    new_voice = {"female": TEST_VOICES["female"]}
-    pool, _ = voiced_sets(data, train_ids[: max(ns)], new_voice)
-    pool = pool["female"]
+    pool, _ = voiced_sets(data, train_ids[: max(ns)], {"new": VOICES[voice]})
+    pool = pool["new"]
     base = model_set(models_dir)
     curve = {0: scores(base, test_ds)["r_T_face"]}
     for n in ns:
@@ -119,6 +119,7 @@ def main():
     ap.add_argument("--data", default=str(SHARED))
     ap.add_argument("--n-test", type=int, default=None, help="score the first N held-out utterances (default all)")
     ap.add_argument("--adapt", default="", help="learning curve sizes, e.g. 10,25,50,100 (adapts the last --models)")
+    ap.add_argument("--adapt-voice", default="child", choices=[v for v in VOICES if v != "own"])
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
@@ -145,9 +146,9 @@ def main():
             print("  report outside share:", {v: round(x["outside"], 3) for v, x in res["models"][d]["report"].items()})
     if a.adapt:
         ns = [int(n) for n in a.adapt.split(",")]
-        female, _ = voiced_sets(a.data, test_ids, {"female": TEST_VOICES["female"]})
-        res["adapt"] = {"models": a.models[-1], "voice": "female",
-                        "r_T_face": learning_curve(a.models[-1], a.data, train_ids, female["female"], ns)}
+        res["adapt"] = {"models": a.models[-1], "voice": a.adapt_voice,
+                        "r_T_face": learning_curve(a.models[-1], a.data, train_ids, sets[a.adapt_voice], ns,
+                                                   a.adapt_voice)}
     res["seconds"] = time.perf_counter() - t0
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1) + "\n")

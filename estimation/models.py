@@ -8,7 +8,11 @@ learned attribute, keyed ``state__<name>``.
 Shipped files (in ``estimation/models/``): ``face_pca.npz``, ``face_<method>.npz``
 for each face method, ``face_closure.npz`` (the lip-closure head, :mod:`estimation.closure`;
 only for PCAs that cover the inner lips), ``head_<method>.npz`` for each head method.  Retrain with
-``avstim estimate train --data ../shared/data/grid_s1 --out estimation/models``.
+``avstim estimate train --data ../shared/data/grid_s1 --out estimation/models`` (with parselmouth
+installed, ``pip install 'avstim[voice]'``, every utterance also trains in 3 voice-changed copies,
+:func:`estimation.train.load_dataset`; ``meta["augment"]`` says how).  The face PCA's ``meta["voice"]``
+holds the training talker's voice (:func:`estimation.voice.training_profile`), against which
+``estimate run`` reports how far an input voice lies (a track's ``meta["voice"]``).
 """
 
 from __future__ import annotations
