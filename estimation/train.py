@@ -475,23 +475,33 @@ def apply_closure(pcs: np.ndarray, closure, inputs: np.ndarray, pca, names, rest
 
 
 def train_models(ds: Dataset, *, face_methods=FACE_METHODS, head_methods=HEAD_METHODS,
-                 progress: bool = False, closure: bool = True) -> dict:
+                 progress: bool = False, closure: bool = True, augment_face: bool = False) -> dict:
     """Fit the PCA, every face method and every head method on ``ds``; with ``closure`` and
-    inner lips in the recordings also the closure head (``models["closure"]``)."""
+    inner lips in the recordings also the closure head (``models["closure"]``).
+
+    The head methods train on every utterance of ``ds``, its voice-changed copies
+    (:func:`load_dataset` with ``augment``) included; the PCA, the face methods and the closure head
+    on the original recordings only unless ``augment_face`` (measured on the grid_s1 held-out split,
+    ``benchmarks/voice_robustness.py``: face augmentation lifts r_T under the issue's four Praat voices
+    from 0.780-0.868 to 0.859-0.869 but lowers the talker's own /b/-/g/ contrast from 0.80x to 0.68x of
+    the measured one and its bilabial closures from 95.5 % to 91.4 %)."""
     from tqdm import tqdm
 
+    head_ds = ds
+    if not augment_face:
+        ds = Dataset([u for u in ds.utterances if u.voice is None], ds.marker_names, ds.fps, ds.meta)
     pca = fit_pca(ds)
     y = face_targets(ds, pca)
     models = {"pca": pca, "face": {}, "head": {}}
-    H = [u.head_inputs for u in ds.utterances]
-    P = [u.centred_pose for u in ds.utterances]
+    H = [u.head_inputs for u in head_ds.utterances]
+    P = [u.centred_pose for u in head_ds.utterances]
     jobs = [("face", m) for m in face_methods] + [("head", m) for m in head_methods]
     if closure and face_methods and has_inner_lips(ds.marker_names):
         jobs.append(("closure", CLOSURE_METHOD))
     bar = tqdm(jobs, desc="train", unit="model", disable=not progress, leave=False)
     for part, m in bar:
         bar.set_postfix_str(f"{part} {m}")
-        log.info("training %s method %s on %d utterances", part, m, len(y))
+        log.info("training %s method %s on %d utterances", part, m, len(H if part == "head" else y))
         if part == "closure":
             models["closure"] = fit_closure(ds, pca.mean_)
         elif part == "face":
@@ -518,38 +528,42 @@ def default_augment() -> int:
 
 def train_all(data_dir, out_dir, *, holdout: float = 0.0, face_methods=FACE_METHODS,
               head_methods=HEAD_METHODS, progress: bool = True, augment: int | None = None,
-              seed: int = 0) -> dict[str, Path]:
+              seed: int = 0, augment_face: bool = False) -> dict[str, Path]:
     """Train every shipped model on ``data_dir`` and write them to ``out_dir``.
 
     ``holdout`` > 0 leaves out the last fraction of the sha1-sorted ids (see
     :func:`split_ids`); the default 0 trains on all utterances.  ``augment`` voice-changed copies
     of every training utterance are added (:func:`load_dataset`; default :func:`default_augment`:
-    :data:`AUGMENT_COPIES` with parselmouth installed); the face PCA's ``meta["voice"]`` stores the
-    training talker's voice (:func:`estimation.voice.training_profile`) for the run-time report.
+    :data:`AUGMENT_COPIES` with parselmouth installed): the head models train on them, the face models
+    only with ``augment_face`` (:func:`train_models`); the face PCA's ``meta["voice"]`` stores the
+    training talker's voice (:func:`estimation.voice.training_profile`, with the augmentation's ranges
+    where the face trained on it) for the run-time report.
     Returns name -> path.
     """
     ids = list_ids(data_dir)
     train_ids, _ = split_ids(ids, holdout)
     augment = default_augment() if augment is None else int(augment)
     ds = load_dataset(data_dir, train_ids, progress=progress, augment=augment, seed=seed)
-    models = train_models(ds, face_methods=face_methods, head_methods=head_methods, progress=progress)
+    models = train_models(ds, face_methods=face_methods, head_methods=head_methods, progress=progress,
+                          augment_face=augment_face)
     originals = [u for u in ds.utterances if u.voice is None]
     meta = {**feature_meta(), "fps": ds.fps, "n_utterances": len(originals),
-            "marker_names": list(ds.marker_names), "data": Path(data_dir).name, "holdout": holdout,
-            "augment": ds.meta.get("augment")}
+            "marker_names": list(ds.marker_names), "data": Path(data_dir).name, "holdout": holdout}
+    face_aug = ds.meta.get("augment") if augment_face else None
     out = {}
     if face_methods:  # the PCA and closure head belong to the face models
         lips = INNER_GAP_MARKERS if has_inner_lips(ds.marker_names) else LIP_MARKERS
         rest = rest_shape([u.markers for u in ds.utterances], [u.valid for u in ds.utterances], ds.marker_names,
                           models["pca"].mean_, lips=lips)
-        pca_meta = {**meta, "voice": _voice_profile(originals, ds.meta.get("augment"))}
+        pca_meta = {**meta, "augment": face_aug, "voice": _voice_profile(originals, face_aug)}
         if rest is not None:
             pca_meta["rest_markers"] = rest.tolist()
             pca_meta["rest_rule"] = f"mean of the frames with the lowest {REST_QUANTILE:.0%} lip aperture {lips}"
         out["pca"] = save_model(models["pca"], pca_path(out_dir), meta=pca_meta)
         if "closure" in models:
             out["face_closure"] = save_model(models["closure"], closure_model_path(out_dir),
-                                             meta={**meta, **models["closure"].meta, "method": CLOSURE_METHOD})
+                                             meta={**meta, "augment": face_aug, **models["closure"].meta,
+                                                   "method": CLOSURE_METHOD})
         else:
             stale = closure_model_path(out_dir)
             if stale.is_file():  # a closure head from another PCA must not be paired with this one
@@ -557,9 +571,10 @@ def train_all(data_dir, out_dir, *, holdout: float = 0.0, face_methods=FACE_METH
                 log.warning("%s: removed (no inner lips in %s, so no closure head was trained)", stale, data_dir)
     for m, est in models["face"].items():
         out[f"face_{m}"] = save_model(est, face_model_path(m, out_dir),
-                                      meta={**meta, "method": m, "inputs": FACE_INPUTS[m]})
+                                      meta={**meta, "augment": face_aug, "method": m, "inputs": FACE_INPUTS[m]})
     for m, est in models["head"].items():
-        out[f"head_{m}"] = save_model(est, head_model_path(m, out_dir), meta={**meta, "method": m})
+        out[f"head_{m}"] = save_model(est, head_model_path(m, out_dir),
+                                      meta={**meta, "augment": ds.meta.get("augment"), "method": m})
     return out
 
 

@@ -137,12 +137,21 @@ def test_trained_models_store_the_voice_and_tracks_report_it(make_recording, arc
     from estimation.pipeline import estimate_track
     from estimation.train import train_all
 
+    from estimation.models import load_head_model
+
     d = make_recording(n_utt=3, seconds=1.6)
     out = tmp_path / "models"
     train_all(d, out, face_methods=("linear",), head_methods=("linear",), progress=False, augment=1)
-    meta = load_pca(models_dir=out).meta
-    assert meta["augment"]["copies"] == 1 and meta["n_utterances"] == 3
-    assert meta["voice"]["augmented"] and len(meta["voice"]["ltas_reference"]) == V.LTAS_GRID_HZ.shape[0]
+    meta = load_pca(models_dir=out).meta  # the face trains on the recordings, the head on the copies too
+    assert meta["augment"] is None and meta["n_utterances"] == 3 and not meta["voice"]["augmented"]
+    assert load_head_model("linear", models_dir=out).meta["augment"]["copies"] == 1
+    assert len(meta["voice"]["ltas_reference"]) == V.LTAS_GRID_HZ.shape[0]
+    own_range = meta["voice"]["covered"]["formant_ratio"]
+    train_all(d, tmp_path / "aug", face_methods=("linear",), head_methods=(), progress=False, augment=1,
+              augment_face=True)
+    aug = load_pca(models_dir=tmp_path / "aug").meta
+    assert aug["augment"]["copies"] == 1 and aug["voice"]["augmented"]
+    assert aug["voice"]["covered"]["formant_ratio"][1] >= max(own_range[1], V.AUGMENT_FORMANT[1])
     x, sr = load_audio(arctic)
     tr = estimate_track(x[: int(1.6 * sr)], sr, face_method="linear", head_method="linear", models_dir=out,
                         eyes=None)
