@@ -2,9 +2,9 @@
 
 ``register(subparsers)`` adds ``estimate`` with:
 
-* ``train --data DIR --out DIR [--holdout F] [--only face|head] [--augment N] [--augment-face]``: train and write
-  every shipped model (the head models also on N voice-changed copies of every utterance, default 3 where
-  parselmouth is installed; the face models too with ``--augment-face``);
+* ``train --data DIR --out DIR [--holdout F] [--only face|head] [--augment N] [--augment-face on|off]``: train
+  and write every shipped model (the head models and the default face network also on N voice-changed copies
+  of every utterance, default 3 where parselmouth is installed);
 * ``adapt --data DIR --out DIR [--models DIR] [--n N]``: the stored models with the default face model
   fine-tuned on a new talker's recordings (:mod:`estimation.adapt`);
 * ``evaluate --data DIR --json OUT [--plots DIR] [--models DIR] [--holdout F | --test-split F]``: scores of
@@ -61,7 +61,7 @@ def cmd_train(args) -> int:
     out = train_all(_data_dir(args.data), out_dir, holdout=args.holdout,
                     face_methods=FACE_METHODS if "face" in parts else (),
                     head_methods=HEAD_METHODS if "head" in parts else (), augment=args.augment,
-                    augment_face=args.augment_face)
+                    augment_face=args.augment_face == "on")
     emg_dir = Path(args.emg_data) if args.emg_data else Path(args.data).parent / "grid_s1_emg"
     if "emg" in parts and (args.emg_data or emg_dir.is_dir()):
         from .emg.train import train_all_emg
@@ -195,10 +195,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     t.add_argument("--augment", type=int, default=None,
                    help="voice-changed copies of every training utterance (Praat 'Change gender', needs parselmouth; "
                         "default 3 where it is installed, 0: none); the head models train on them")
-    t.add_argument("--augment-face", action="store_true",
-                   help="the face models train on the voice-changed copies too: they hold up across voices "
-                        "(held-out r_T >= 0.86 under the issue's four voices) but the talker's own /b/-/g/ contrast "
-                        "falls to 0.68x of the measured (README, 'Other voices')")
+    t.add_argument("--augment-face", choices=("on", "off"), default="on",
+                   help="on (default): the default face network also trains on the voice copies, then is fine-tuned "
+                        "on the recordings' own voice; off: the face models train on the recordings only")
     t.set_defaults(func=cmd_train)
 
     a = sub.add_parser("adapt", help="fine-tune the shipped face models on a new talker's recording folder")

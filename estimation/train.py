@@ -475,21 +475,23 @@ def apply_closure(pcs: np.ndarray, closure, inputs: np.ndarray, pca, names, rest
 
 
 def train_models(ds: Dataset, *, face_methods=FACE_METHODS, head_methods=HEAD_METHODS,
-                 progress: bool = False, closure: bool = True, augment_face: bool = False) -> dict:
+                 progress: bool = False, closure: bool = True, augment_face: bool = True) -> dict:
     """Fit the PCA, every face method and every head method on ``ds``; with ``closure`` and
     inner lips in the recordings also the closure head (``models["closure"]``).
 
     The head methods train on every utterance of ``ds``, its voice-changed copies
-    (:func:`load_dataset` with ``augment``) included; the PCA, the face methods and the closure head
-    on the original recordings only unless ``augment_face`` (measured on the grid_s1 held-out split,
-    ``benchmarks/voice_robustness.py``: face augmentation lifts r_T under the issue's four Praat voices
-    from 0.780-0.868 to 0.859-0.869 but lowers the talker's own /b/-/g/ contrast from 0.80x to 0.68x of
-    the measured one and its bilabial closures from 95.5 % to 91.4 %)."""
+    (:func:`load_dataset` with ``augment``) included; the PCA, the closure head and the face methods
+    on the original recordings, except, with ``augment_face``, the networks (:data:`AUGMENTED_FACE_METHODS`):
+    they train on the copies too and are then fine-tuned on the originals
+    (:func:`estimation.adapt.fine_tune` with :data:`OWN_VOICE_TUNING`).  Measured on the grid_s1 held-out
+    split (``benchmarks/voice_robustness.py``): the copies alone lift r_T under the issue's four Praat voices
+    from 0.780-0.868 to 0.859-0.869 but lower the talker's own /b/-/g/ contrast from 0.80x to 0.68x of the
+    measured one (bilabial closures 95.5 -> 91.4 % with the closure head on them too); the fine-tuning on
+    the own voice brings the contrast back to 0.80x and keeps 0.853-0.872 under the four voices."""
     from tqdm import tqdm
 
-    head_ds = ds
-    if not augment_face:
-        ds = Dataset([u for u in ds.utterances if u.voice is None], ds.marker_names, ds.fps, ds.meta)
+    head_ds, aug_ds = ds, ds
+    ds = Dataset([u for u in ds.utterances if u.voice is None], ds.marker_names, ds.fps, ds.meta)
     pca = fit_pca(ds)
     y = face_targets(ds, pca)
     models = {"pca": pca, "face": {}, "head": {}}
@@ -504,6 +506,8 @@ def train_models(ds: Dataset, *, face_methods=FACE_METHODS, head_methods=HEAD_ME
         log.info("training %s method %s on %d utterances", part, m, len(H if part == "head" else y))
         if part == "closure":
             models["closure"] = fit_closure(ds, pca.mean_)
+        elif part == "face" and augment_face and m in AUGMENTED_FACE_METHODS and len(aug_ds.utterances) > len(y):
+            models["face"][m] = _augmented_face(m, aug_ds, ds, pca)
         elif part == "face":
             X = [u.inputs(FACE_INPUTS[m]) for u in ds.utterances]
             models["face"][m] = make_face_estimator(m).fit(X, y)
@@ -513,6 +517,24 @@ def train_models(ds: Dataset, *, face_methods=FACE_METHODS, head_methods=HEAD_ME
 
 
 AUGMENT_COPIES = 3  # voice-changed copies of every training utterance (estimate train --augment)
+AUGMENTED_FACE_METHODS = ("context-mlp",)  # the face methods trained on the voice copies (train_models)
+#: the own-voice fine-tuning after the voice copies (estimation.adapt.fine_tune's arguments)
+OWN_VOICE_TUNING = {"max_epochs": 16, "pull": 1e-2, "learning_rate": 3e-4, "val_fraction": 0.1, "patience": 4}
+
+
+def _augmented_face(method: str, aug_ds: Dataset, own_ds: Dataset, pca: FacePCA):
+    """Face method ``method`` trained on ``aug_ds`` (recordings + voice copies), then fine-tuned on the
+    recordings ``own_ds`` (:data:`OWN_VOICE_TUNING`)."""
+    from .adapt import fine_tune
+
+    kind = FACE_INPUTS[method]
+    est = make_face_estimator(method).fit([u.inputs(kind) for u in aug_ds.utterances], face_targets(aug_ds, pca))
+    tuned = fine_tune(est, [u.inputs(kind) for u in own_ds.utterances], face_targets(own_ds, pca),
+                      **OWN_VOICE_TUNING)
+    tuned.own_voice_epochs_ = tuned.adapt_epochs_
+    log.info("face %s: trained on %d utterances with voice copies, fine-tuned on the %d recordings (epochs %s)",
+             method, len(aug_ds.utterances), len(own_ds.utterances), tuned.adapt_epochs_)
+    return tuned
 
 
 def default_augment() -> int:
@@ -528,16 +550,16 @@ def default_augment() -> int:
 
 def train_all(data_dir, out_dir, *, holdout: float = 0.0, face_methods=FACE_METHODS,
               head_methods=HEAD_METHODS, progress: bool = True, augment: int | None = None,
-              seed: int = 0, augment_face: bool = False) -> dict[str, Path]:
+              seed: int = 0, augment_face: bool = True) -> dict[str, Path]:
     """Train every shipped model on ``data_dir`` and write them to ``out_dir``.
 
     ``holdout`` > 0 leaves out the last fraction of the sha1-sorted ids (see
     :func:`split_ids`); the default 0 trains on all utterances.  ``augment`` voice-changed copies
     of every training utterance are added (:func:`load_dataset`; default :func:`default_augment`:
-    :data:`AUGMENT_COPIES` with parselmouth installed): the head models train on them, the face models
-    only with ``augment_face`` (:func:`train_models`); the face PCA's ``meta["voice"]`` stores the
+    :data:`AUGMENT_COPIES` with parselmouth installed): the head models and, with ``augment_face``, the
+    default face network train on them (:func:`train_models`); the face PCA's ``meta["voice"]`` stores the
     training talker's voice (:func:`estimation.voice.training_profile`, with the augmentation's ranges
-    where the face trained on it) for the run-time report.
+    where the face network trained on it) for the run-time report.
     Returns name -> path.
     """
     ids = list_ids(data_dir)
@@ -549,7 +571,7 @@ def train_all(data_dir, out_dir, *, holdout: float = 0.0, face_methods=FACE_METH
     originals = [u for u in ds.utterances if u.voice is None]
     meta = {**feature_meta(), "fps": ds.fps, "n_utterances": len(originals),
             "marker_names": list(ds.marker_names), "data": Path(data_dir).name, "holdout": holdout}
-    face_aug = ds.meta.get("augment") if augment_face else None
+    face_aug = ds.meta.get("augment") if augment_face and "context-mlp" in models["face"] else None
     out = {}
     if face_methods:  # the PCA and closure head belong to the face models
         lips = INNER_GAP_MARKERS if has_inner_lips(ds.marker_names) else LIP_MARKERS
@@ -562,16 +584,17 @@ def train_all(data_dir, out_dir, *, holdout: float = 0.0, face_methods=FACE_METH
         out["pca"] = save_model(models["pca"], pca_path(out_dir), meta=pca_meta)
         if "closure" in models:
             out["face_closure"] = save_model(models["closure"], closure_model_path(out_dir),
-                                             meta={**meta, "augment": face_aug, **models["closure"].meta,
-                                                   "method": CLOSURE_METHOD})
+                                             meta={**meta, **models["closure"].meta, "method": CLOSURE_METHOD})
         else:
             stale = closure_model_path(out_dir)
             if stale.is_file():  # a closure head from another PCA must not be paired with this one
                 stale.unlink()
                 log.warning("%s: removed (no inner lips in %s, so no closure head was trained)", stale, data_dir)
     for m, est in models["face"].items():
+        aug_m = ({**face_aug, "own_voice_tuning": {**OWN_VOICE_TUNING, "best_epochs": est.own_voice_epochs_}}
+                 if face_aug and hasattr(est, "own_voice_epochs_") else None)
         out[f"face_{m}"] = save_model(est, face_model_path(m, out_dir),
-                                      meta={**meta, "augment": face_aug, "method": m, "inputs": FACE_INPUTS[m]})
+                                      meta={**meta, "augment": aug_m, "method": m, "inputs": FACE_INPUTS[m]})
     for m, est in models["head"].items():
         out[f"head_{m}"] = save_model(est, head_model_path(m, out_dir),
                                       meta={**meta, "augment": ds.meta.get("augment"), "method": m})

@@ -129,8 +129,10 @@ def test_track_carries_the_voice_report(tmp_path):
 
 
 def test_trained_models_store_the_voice_and_tracks_report_it(make_recording, arctic, tmp_path):
-    """train_all with voice augmentation writes the talker's voice profile into the face PCA; a track estimated
-    with those models reports the input's median F0 and formant ratio in its meta."""
+    """train_all with voice augmentation: the head models train on the voice copies; the face network too, then
+    fine-tuned on the own voice (augment_face, the default), the other face methods on the recordings only;
+    the face PCA stores the talker's voice profile (covering the augmentation's ranges where the face network
+    trained on them); a track estimated with those models reports the input's median F0 and formant ratio."""
     pytest.importorskip("parselmouth")
     from estimation.audio import load_audio
     from estimation.models import load_pca
@@ -141,16 +143,22 @@ def test_trained_models_store_the_voice_and_tracks_report_it(make_recording, arc
 
     d = make_recording(n_utt=3, seconds=1.6)
     out = tmp_path / "models"
-    train_all(d, out, face_methods=("linear",), head_methods=("linear",), progress=False, augment=1)
-    meta = load_pca(models_dir=out).meta  # the face trains on the recordings, the head on the copies too
+    train_all(d, out, face_methods=("linear",), head_methods=("linear",), progress=False, augment=1,
+              augment_face=False)
+    meta = load_pca(models_dir=out).meta  # only the face network trains on the copies, the head always
     assert meta["augment"] is None and meta["n_utterances"] == 3 and not meta["voice"]["augmented"]
     assert load_head_model("linear", models_dir=out).meta["augment"]["copies"] == 1
     assert len(meta["voice"]["ltas_reference"]) == V.LTAS_GRID_HZ.shape[0]
     own_range = meta["voice"]["covered"]["formant_ratio"]
-    train_all(d, tmp_path / "aug", face_methods=("linear",), head_methods=(), progress=False, augment=1,
-              augment_face=True)
+    from estimation.models import load_face_model
+
+    train_all(d, tmp_path / "aug", face_methods=("linear", "context-mlp"), head_methods=(), progress=False,
+              augment=1)
     aug = load_pca(models_dir=tmp_path / "aug").meta
     assert aug["augment"]["copies"] == 1 and aug["voice"]["augmented"]
+    tuned = load_face_model("context-mlp", models_dir=tmp_path / "aug").meta["augment"]["own_voice_tuning"]
+    assert len(tuned["best_epochs"]) == 3
+    assert load_face_model("linear", models_dir=tmp_path / "aug").meta["augment"] is None
     assert aug["voice"]["covered"]["formant_ratio"][1] >= max(own_range[1], V.AUGMENT_FORMANT[1])
     x, sr = load_audio(arctic)
     tr = estimate_track(x[: int(1.6 * sr)], sr, face_method="linear", head_method="linear", models_dir=out,
