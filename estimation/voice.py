@@ -224,8 +224,13 @@ def warp_lsp(features: np.ndarray, alpha: float) -> np.ndarray:
 
 # -- how far a voice lies from the training talker(s) ---------------------------------------------------------
 #: the report warns when the input's formant ratio lies outside the range the models were trained on (the
-#: talker's own scatter, widened by the augmentation's range) by more than this factor (see voice_report)
-FORMANT_MARGIN = 1.05
+#: talker's own scatter, widened to the augmentation's range) by more than FORMANT_MARGIN, or its median F0 by
+#: more than F0_MARGIN (factors; see voice_report).  Measured on 160 held-out GRID s1 utterances
+#: (benchmarks/voice_robustness.py): the augmented face keeps r_T >= 0.853 for the voices inside 0.85-1.25 and
+#: falls to 0.817 for a child-like 1.30 / 250 Hz, so the line is the range's edge; per 3-s file it flags 59 % of
+#: that voice and 2.5-9 % of the voices inside (the per-file estimate scatters: 5-95th percentile 0.96-1.05 on
+#: the talker's own voice).  F0 moves the face little (r_T 0.868 vs 0.873 at 190 Hz unaugmented): 15 % margin.
+FORMANT_MARGIN = 1.0
 F0_MARGIN = 1.15
 
 
