@@ -52,8 +52,8 @@ def test_audio_handled_with_warning(arctic, caplog, name, transform, expect):
     assert np.all(np.isfinite(tr.face_pcs)) and np.all(np.isfinite(tr.head_pose))
     if expect:
         assert expect in caplog.text
-    else:
-        assert not caplog.records
+    else:  # the ARCTIC talker is not the training talker: the voice report's warning is the one allowed
+        assert not [r for r in caplog.records if r.name != "estimation.voice"]
     if name == "silent":
         assert np.allclose(tr.face_pcs, tr.face_pcs[0])
 
