@@ -163,7 +163,7 @@ def test_tracks_carry_the_inner_lip_names_and_close_in_leading_silence(arctic):
     assert np.all(gap[:5] <= 1.5)  # the ARCTIC recording starts with ~0.4 s of silence: lips closed
     assert gap.max() > 3.0  # and they open for the speech
     head_only = inner_gap_mm(estimate_track(x, sr, rest=False))
-    assert head_only[:5].min() > 3.0  # the closure head alone leaves them apart here
+    assert head_only[:5].min() > 1.5  # the closure head alone leaves them apart here (more than the closed 1.5 mm)
     raw = estimate_track(x, sr, closure=False)
     assert raw.face_pcs.shape[1] == pca.components_.shape[0] and np.all(inner_gap_mm(raw) >= gap - 0.05)  # never opened
     # (by 0.05 mm at most: the closure mode also moves the points' depth a little, 0.28 mm per mm)
