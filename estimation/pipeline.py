@@ -30,6 +30,7 @@ from .models import load_closure_model, load_face_model, load_head_model, load_p
 from .spectral import DEFAULT_MEL, log_mel_features
 from .cliargs import fps_fraction, fps_text
 from .track import FaceTrack, resample_frames
+from .voice import voice_meta
 
 log = logging.getLogger(__name__)
 
@@ -107,7 +108,7 @@ def estimate_track(audio: np.ndarray, sample_rate: float, *, fps: float = 25.0, 
     return FaceTrack(fps=float(fps), face_pcs=pcs, head_pose=pose, pca_mean=mean, pca_basis=basis,
                      marker_names=names, source=desc, rest=pca_rest(pca),
                      eye_state=None if eye is None else eye.state,
-                     meta={"eyes": eye.meta} if eye is not None else {})
+                     meta={**({"eyes": eye.meta} if eye is not None else {}), **voice_meta(audio, rate, f0, pca, src)})
 
 
 def _checked_audio(audio, sample_rate, fps, head_seed, source: str) -> np.ndarray:

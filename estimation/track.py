@@ -163,7 +163,9 @@ class FaceTrack:
             | ({"rest": self.rest} if self.rest is not None else {})
             | ({"eye_state": self.eye_state, "eye_state_names": np.array(EYE_STATE_NAMES),
                 "eye_state_meta": np.array(json.dumps(self.meta.get("eyes", {}), sort_keys=True))}
-               if self.eye_state is not None else {}))
+               if self.eye_state is not None else {})
+            | ({"voice_meta": np.array(json.dumps(self.meta["voice"], sort_keys=True))}
+               if self.meta.get("voice") else {}))
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "FaceTrack":
@@ -201,7 +203,7 @@ class FaceTrack:
                 source=str(data.get("source", "")),
                 rest=data.get("rest"),
                 eye_state=eyes,
-                meta={"eyes": eye_meta} if eyes is not None else {},
+                meta=({"eyes": eye_meta} if eyes is not None else {}) | _voice_meta(path, data),
             )
         except AvstimError as exc:
             raise AvstimError(str(exc).replace("face track:", f"{path}:", 1)) from None
@@ -250,3 +252,14 @@ def resample_frames(a: np.ndarray, fps_in: float, fps_out: float, n_out: int) ->
         u = k[inner] + rem[inner] / r.denominator
         out[inner] = PchipInterpolator(np.arange(T, dtype=np.float64), a, axis=0, extrapolate=False)(u)
     return out
+
+
+def _voice_meta(path: Path, data: dict) -> dict:
+    """``{"voice": ...}`` from a track file's ``voice_meta`` (JSON, :func:`estimation.voice.voice_report`), or {}."""
+    if "voice_meta" not in data:
+        return {}
+    try:
+        return {"voice": json.loads(str(data["voice_meta"]))}
+    except ValueError:
+        raise AvstimError(f"{path}: field 'voice_meta' is not JSON; remake the track with "
+                          "'avstim estimate run'") from None

@@ -159,6 +159,8 @@ class Utterance:
     mel: np.ndarray | None = None  # (T, 160) log mel energies
     word_labels: tuple[str, ...] = ()  # (N,) alignment labels (incl. 'sil'), if the recording has them
     word_times: np.ndarray | None = None  # (N, 2) start, end (s)
+    audio_path: str = ""  # the recording's audio file
+    voice: tuple | None = None  # (formant ratio, pitch median Hz, pitch range) of a voice-changed copy
 
     def inputs(self, kind: str) -> np.ndarray:
         """Face-model inputs of ``kind`` (see :func:`estimation.face.face_inputs`)."""
@@ -196,12 +198,23 @@ class Dataset:
         return Dataset([u for u in self.utterances if u.id in keep], self.marker_names, self.fps, self.meta)
 
 
-def load_utterance(data_dir, uid: str) -> tuple[Utterance, tuple[str, ...], float]:
+def speech_inputs(audio: np.ndarray, sr: float, times: np.ndarray):
+    """(features (T, 11), log mel (T, 160), F0 (T,)) of mono ``audio`` at ``sr`` Hz for frame ``times`` (T,) s,
+    with the shipped settings (:func:`feature_meta`)."""
+    feats = acoustic_features(audio, sr, times, window_s=WINDOW_S, order=LPC_ORDER)
+    mel = log_mel_features(audio, sr, times, **DEFAULT_MEL)
+    f0 = extract_f0(audio, sr, times, fmin=F0_RANGE[0], fmax=F0_RANGE[1])
+    return feats, mel, f0
+
+
+def load_utterance(data_dir, uid: str, *, voice: tuple | None = None) -> tuple[Utterance, tuple[str, ...], float]:
     """One recording: ``<uid>.npz`` (motion) + ``<uid>.flac`` (audio) of ``data_dir``.
 
     Frames whose markers or head pose hold NaN/inf are marked invalid (masked in
     training and scoring).  Raises :class:`AvstimError` for missing fields, arrays
-    whose frame counts disagree, or audio much shorter than the motion.
+    whose frame counts disagree, or audio much shorter than the motion.  ``voice``
+    (formant ratio, pitch median Hz (0: keep), pitch range) changes the audio's voice first
+    (:func:`estimation.voice.change_gender`, needs parselmouth); the motion stays the recording's.
     """
     data_dir = Path(data_dir)
     npz = data_dir / f"{uid}.npz"
@@ -266,20 +279,25 @@ def load_utterance(data_dir, uid: str) -> tuple[Utterance, tuple[str, ...], floa
                           f"({(T - 1) / fps:.3f} s); audio and motion must cover the same time - trim the motion "
                           "or supply the full recording")
     warn_clipping(audio, str(flac))
-    times = np.arange(T) / fps
-    feats = acoustic_features(audio, sr, times, window_s=WINDOW_S, order=LPC_ORDER)
-    mel = log_mel_features(audio, sr, times, **DEFAULT_MEL)
-    f0 = extract_f0(audio, sr, times, fmin=F0_RANGE[0], fmax=F0_RANGE[1])
-    return Utterance(uid, feats, f0, markers, pose, valid, mel, words, word_times), names, fps
+    if voice is not None:
+        from .voice import change_gender
+
+        audio = change_gender(audio, sr, *voice)
+    feats, mel, f0 = speech_inputs(audio, sr, np.arange(T) / fps)
+    return Utterance(uid, feats, f0, markers, pose, valid, mel, words, word_times, str(flac), voice), names, fps
 
 
-def load_dataset(data_dir, ids=None, *, progress: bool = True) -> Dataset:
-    """Features + targets for ``ids`` (default: all in the manifest)."""
+def load_dataset(data_dir, ids=None, *, progress: bool = True, augment: int = 0, seed: int = 0) -> Dataset:
+    """Features + targets for ``ids`` (default: all in the manifest).
+
+    ``augment`` > 0 adds that many voice-changed copies of every utterance (:func:`voice_copies`, ids
+    ``<id>~voice<k>``, after the originals); ``meta["augment"]`` then says how they were made."""
     from tqdm import tqdm
 
     ids = list_ids(data_dir) if ids is None else list(ids)
-    utts, names, fps = [], None, None
-    for uid in tqdm(ids, desc="features", unit="utt", disable=not progress, leave=False):
+    utts, copies, names, fps = [], [], None, None
+    for uid in tqdm(ids, desc="features" + (f" (+{augment} voices)" if augment else ""), unit="utt",
+                    disable=not progress, leave=False):
         u, n, f = load_utterance(data_dir, uid)
         if names is None:
             names, fps = n, f
@@ -287,7 +305,37 @@ def load_dataset(data_dir, ids=None, *, progress: bool = True) -> Dataset:
             raise AvstimError(f"{Path(data_dir) / (uid + '.npz')}: marker layout/fps differs from the first "
                               "utterance; one folder must hold one speaker's layout")
         utts.append(u)
-    return Dataset(utts, names, fps, {"data_dir": str(data_dir)})
+        if augment:
+            copies.extend(voice_copies(u, augment, seed=seed, fps=f))
+    meta = {"data_dir": str(data_dir)}
+    if augment:
+        from .voice import AUGMENT_FORMANT, AUGMENT_PITCH_HZ, AUGMENT_RANGE
+
+        meta["augment"] = {"copies": int(augment), "seed": int(seed), "formant_ratio": list(AUGMENT_FORMANT),
+                           "pitch_median_hz": list(AUGMENT_PITCH_HZ), "pitch_range": list(AUGMENT_RANGE),
+                           "method": "Praat 'Change gender' (parselmouth), uniform in log ratio / log pitch"}
+        log.info("%s: %d utterances + %d voice-changed copies", data_dir, len(utts), len(copies))
+    return Dataset(utts + copies, names, fps, meta)
+
+
+def voice_copies(u: Utterance, n: int, *, seed: int = 0, fps: float = 25.0) -> list[Utterance]:
+    """``n`` copies of utterance ``u`` whose audio (``u.audio_path``) is voice-changed
+    (:func:`estimation.voice.change_gender`) to voices drawn by :func:`estimation.voice.random_voice` from a
+    generator seeded by ``seed`` and the utterance id (the same copies on every run); the motion is ``u``'s."""
+    import dataclasses
+    import zlib
+
+    from .voice import change_gender, random_voice
+
+    rng = np.random.default_rng([int(seed), zlib.crc32(u.id.encode())])
+    audio, sr = load_audio(u.audio_path, target_rate=SAMPLE_RATE)
+    times = np.arange(u.markers.shape[0]) / fps
+    out = []
+    for k in range(int(n)):
+        v = random_voice(rng)
+        feats, mel, f0 = speech_inputs(change_gender(audio, sr, *v), sr, times)
+        out.append(dataclasses.replace(u, id=f"{u.id}~voice{k}", features=feats, mel=mel, f0=f0, voice=v))
+    return out
 
 
 def inner_indices(names) -> tuple[int, ...]:
@@ -427,25 +475,39 @@ def apply_closure(pcs: np.ndarray, closure, inputs: np.ndarray, pca, names, rest
 
 
 def train_models(ds: Dataset, *, face_methods=FACE_METHODS, head_methods=HEAD_METHODS,
-                 progress: bool = False, closure: bool = True) -> dict:
+                 progress: bool = False, closure: bool = True, augment_face: bool = True) -> dict:
     """Fit the PCA, every face method and every head method on ``ds``; with ``closure`` and
-    inner lips in the recordings also the closure head (``models["closure"]``)."""
+    inner lips in the recordings also the closure head (``models["closure"]``).
+
+    The head methods train on every utterance of ``ds``, its voice-changed copies
+    (:func:`load_dataset` with ``augment``) included; the PCA, the closure head and the face methods
+    on the original recordings, except, with ``augment_face``, the networks (:data:`AUGMENTED_FACE_METHODS`):
+    they train on the copies too and are then fine-tuned on the originals
+    (:func:`estimation.adapt.fine_tune` with :data:`OWN_VOICE_TUNING`).  Measured on the grid_s1 held-out
+    split (``benchmarks/voice_robustness.py``): the copies alone lift r_T under the issue's four Praat voices
+    from 0.780-0.868 to 0.859-0.869 but lower the talker's own /b/-/g/ contrast from 0.80x to 0.68x of the
+    measured one (bilabial closures 95.5 -> 91.4 % with the closure head on them too); the fine-tuning on
+    the own voice brings the contrast back to 0.80x and keeps 0.853-0.872 under the four voices."""
     from tqdm import tqdm
 
+    head_ds, aug_ds = ds, ds
+    ds = Dataset([u for u in ds.utterances if u.voice is None], ds.marker_names, ds.fps, ds.meta)
     pca = fit_pca(ds)
     y = face_targets(ds, pca)
     models = {"pca": pca, "face": {}, "head": {}}
-    H = [u.head_inputs for u in ds.utterances]
-    P = [u.centred_pose for u in ds.utterances]
+    H = [u.head_inputs for u in head_ds.utterances]
+    P = [u.centred_pose for u in head_ds.utterances]
     jobs = [("face", m) for m in face_methods] + [("head", m) for m in head_methods]
     if closure and face_methods and has_inner_lips(ds.marker_names):
         jobs.append(("closure", CLOSURE_METHOD))
     bar = tqdm(jobs, desc="train", unit="model", disable=not progress, leave=False)
     for part, m in bar:
         bar.set_postfix_str(f"{part} {m}")
-        log.info("training %s method %s on %d utterances", part, m, len(y))
+        log.info("training %s method %s on %d utterances", part, m, len(H if part == "head" else y))
         if part == "closure":
             models["closure"] = fit_closure(ds, pca.mean_)
+        elif part == "face" and augment_face and m in AUGMENTED_FACE_METHODS and len(aug_ds.utterances) > len(y):
+            models["face"][m] = _augmented_face(m, aug_ds, ds, pca)
         elif part == "face":
             X = [u.inputs(FACE_INPUTS[m]) for u in ds.utterances]
             models["face"][m] = make_face_estimator(m).fit(X, y)
@@ -454,25 +516,68 @@ def train_models(ds: Dataset, *, face_methods=FACE_METHODS, head_methods=HEAD_ME
     return models
 
 
+AUGMENT_COPIES = 3  # voice-changed copies of every training utterance (estimate train --augment)
+AUGMENTED_FACE_METHODS = ("context-mlp",)  # the face methods trained on the voice copies (train_models)
+#: the own-voice fine-tuning after the voice copies (estimation.adapt.fine_tune's arguments)
+OWN_VOICE_TUNING = {"max_epochs": 16, "pull": 1e-2, "learning_rate": 3e-4, "val_fraction": 0.1, "patience": 4}
+
+
+def _augmented_face(method: str, aug_ds: Dataset, own_ds: Dataset, pca: FacePCA):
+    """Face method ``method`` trained on ``aug_ds`` (recordings + voice copies), then fine-tuned on the
+    recordings ``own_ds`` (:data:`OWN_VOICE_TUNING`)."""
+    from .adapt import fine_tune
+
+    kind = FACE_INPUTS[method]
+    est = make_face_estimator(method).fit([u.inputs(kind) for u in aug_ds.utterances], face_targets(aug_ds, pca))
+    tuned = fine_tune(est, [u.inputs(kind) for u in own_ds.utterances], face_targets(own_ds, pca),
+                      **OWN_VOICE_TUNING)
+    tuned.own_voice_epochs_ = tuned.adapt_epochs_
+    log.info("face %s: trained on %d utterances with voice copies, fine-tuned on the %d recordings (epochs %s)",
+             method, len(aug_ds.utterances), len(own_ds.utterances), tuned.adapt_epochs_)
+    return tuned
+
+
+def default_augment() -> int:
+    """:data:`AUGMENT_COPIES` where parselmouth is installed, else 0 with a warning saying how to get it."""
+    try:
+        import parselmouth  # noqa: F401
+    except ImportError:
+        log.warning("parselmouth is not installed: training without voice augmentation (the models will hold up "
+                    "less well for other voices); pip install 'avstim[voice]' to train the shipped models")
+        return 0
+    return AUGMENT_COPIES
+
+
 def train_all(data_dir, out_dir, *, holdout: float = 0.0, face_methods=FACE_METHODS,
-              head_methods=HEAD_METHODS, progress: bool = True) -> dict[str, Path]:
+              head_methods=HEAD_METHODS, progress: bool = True, augment: int | None = None,
+              seed: int = 0, augment_face: bool = True) -> dict[str, Path]:
     """Train every shipped model on ``data_dir`` and write them to ``out_dir``.
 
     ``holdout`` > 0 leaves out the last fraction of the sha1-sorted ids (see
-    :func:`split_ids`); the default 0 trains on all utterances.  Returns name -> path.
+    :func:`split_ids`); the default 0 trains on all utterances.  ``augment`` voice-changed copies
+    of every training utterance are added (:func:`load_dataset`; default :func:`default_augment`:
+    :data:`AUGMENT_COPIES` with parselmouth installed): the head models and, with ``augment_face``, the
+    default face network train on them (:func:`train_models`); the face PCA's ``meta["voice"]`` stores the
+    training talker's voice (:func:`estimation.voice.training_profile`, with the augmentation's ranges
+    where the face network trained on it) for the run-time report.
+    Returns name -> path.
     """
     ids = list_ids(data_dir)
     train_ids, _ = split_ids(ids, holdout)
-    ds = load_dataset(data_dir, train_ids, progress=progress)
-    models = train_models(ds, face_methods=face_methods, head_methods=head_methods, progress=progress)
-    meta = {**feature_meta(), "fps": ds.fps, "n_utterances": len(ds.utterances),
+    augment = default_augment() if augment is None else int(augment)
+    ds = load_dataset(data_dir, train_ids, progress=progress, augment=augment, seed=seed)
+    models = train_models(ds, face_methods=face_methods, head_methods=head_methods, progress=progress,
+                          augment_face=augment_face)
+    originals = [u for u in ds.utterances if u.voice is None]
+    meta = {**feature_meta(), "fps": ds.fps, "n_utterances": len(originals),
             "marker_names": list(ds.marker_names), "data": Path(data_dir).name, "holdout": holdout}
+    face_aug = ds.meta.get("augment") if augment_face and "context-mlp" in models["face"] else None
     out = {}
     if face_methods:  # the PCA and closure head belong to the face models
         lips = INNER_GAP_MARKERS if has_inner_lips(ds.marker_names) else LIP_MARKERS
         rest = rest_shape([u.markers for u in ds.utterances], [u.valid for u in ds.utterances], ds.marker_names,
                           models["pca"].mean_, lips=lips)
-        pca_meta = dict(meta)
+        pca_meta = {**meta, "augment": face_aug, "voice": _voice_profile(originals, face_aug)}
         if rest is not None:
             pca_meta["rest_markers"] = rest.tolist()
             pca_meta["rest_rule"] = f"mean of the frames with the lowest {REST_QUANTILE:.0%} lip aperture {lips}"
@@ -486,11 +591,22 @@ def train_all(data_dir, out_dir, *, holdout: float = 0.0, face_methods=FACE_METH
                 stale.unlink()
                 log.warning("%s: removed (no inner lips in %s, so no closure head was trained)", stale, data_dir)
     for m, est in models["face"].items():
+        aug_m = ({**face_aug, "own_voice_tuning": {**OWN_VOICE_TUNING, "best_epochs": est.own_voice_epochs_}}
+                 if face_aug and hasattr(est, "own_voice_epochs_") else None)
         out[f"face_{m}"] = save_model(est, face_model_path(m, out_dir),
-                                      meta={**meta, "method": m, "inputs": FACE_INPUTS[m]})
+                                      meta={**meta, "augment": aug_m, "method": m, "inputs": FACE_INPUTS[m]})
     for m, est in models["head"].items():
-        out[f"head_{m}"] = save_model(est, head_model_path(m, out_dir), meta={**meta, "method": m})
+        out[f"head_{m}"] = save_model(est, head_model_path(m, out_dir),
+                                      meta={**meta, "augment": ds.meta.get("augment"), "method": m})
     return out
+
+
+def _voice_profile(utts: list[Utterance], augment: dict | None) -> dict:
+    """:func:`estimation.voice.training_profile` of the original (not voice-changed) training utterances."""
+    from .voice import ltas, training_profile
+
+    spectra = [ltas(load_audio(u.audio_path, target_rate=SAMPLE_RATE)[0], SAMPLE_RATE) for u in utts if u.audio_path]
+    return training_profile(spectra, [u.f0 for u in utts], augment)
 
 
 def _pooled_r(pairs) -> float:
