@@ -195,7 +195,8 @@ def _audio_track(args, fps: float | None):
     audio, sr = load_audio(args.audio)
     eyes = args.eyes or "speech"
     return estimate_track(audio, sr, fps=25.0 if fps is None else fps, face_method=args.face_method,
-                          models_dir=args.models, head_method=args.head_method, source=str(args.audio), head_seed=args.head_seed or 0,
+                          models_dir=args.models, head_method=args.head_method, source=str(args.audio),
+                          head_seed=args.head_seed or 0,
                           eyes=None if eyes == "none" else eyes, eye_seed=args.eye_seed or 0,
                           scene=args.scene or "perception", rest=(args.rest or "pauses") == "pauses")
 
