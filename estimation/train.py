@@ -525,7 +525,7 @@ OWN_VOICE_TUNING = {"max_epochs": 16, "pull": 1e-2, "learning_rate": 3e-4, "val_
 def _augmented_face(method: str, aug_ds: Dataset, own_ds: Dataset, pca: FacePCA):
     """Face method ``method`` trained on ``aug_ds`` (recordings + voice copies), then fine-tuned on the
     recordings ``own_ds`` (:data:`OWN_VOICE_TUNING`)."""
-    from .adapt import fine_tune
+    from .finetune import fine_tune
 
     kind = FACE_INPUTS[method]
     est = make_face_estimator(method).fit([u.inputs(kind) for u in aug_ds.utterances], face_targets(aug_ds, pca))

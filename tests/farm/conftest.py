@@ -149,8 +149,17 @@ def copy_job(src_job: Path, dst: Path) -> Path:
 @pytest.fixture
 def farm():
     """Helpers: ``farm.make_job(root, arctic, chunk=, text=)``, ``farm.output_hashes(out)``,
-    ``farm.copy_job(job, dst)``."""
+    ``farm.copy_job(job, dst)``, ``farm.own_lines(stderr)``."""
     import types
 
     return types.SimpleNamespace(make_job=make_job, output_hashes=output_hashes, copy_job=copy_job,
-                                 assert_same=assert_same_outputs, JOB=JOB)
+                                 assert_same=assert_same_outputs, JOB=JOB, own_lines=own_lines)
+
+
+VOICE_WARNING = "voice outside the models' training range"
+
+
+def own_lines(stderr: str) -> list[str]:
+    """The stderr lines of a run but the estimator's voice warning (estimation.voice: the ARCTIC test
+    audio reads as outside the training talker's range), which every job on it logs once per utterance."""
+    return [ln for ln in stderr.strip().splitlines() if VOICE_WARNING not in ln]

@@ -53,7 +53,7 @@ def test_interrupt_after_the_first_frame_is_one_line(tmp_path, arctic, farm, sig
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
     assert proc.returncode == code, stderr[-3000:]
-    assert stderr.strip() == f"avstim: interrupted ({signal.Signals(sig).name})", stderr[-3000:]
+    assert farm.own_lines(stderr) == [f"avstim: interrupted ({signal.Signals(sig).name})"], stderr[-3000:]
     assert "Traceback" not in stdout
     deadline = time.time() + 30  # the workers were stopped by the driver
     while _group_alive(proc.pid) and time.time() < deadline:

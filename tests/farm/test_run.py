@@ -314,7 +314,7 @@ def test_quiet_failed_task_prints_one_line(tmp_path, arctic, farm):
     p = subprocess.run([sys.executable, "-m", "render.cli", "farm", "run", str(job), "--quiet", "--workers", "1"],
                        env=env, capture_output=True, text=True, timeout=300)
     assert p.returncode == 1, p.stderr
-    err = p.stderr.strip().splitlines()
+    err = farm.own_lines(p.stderr)
     failed = [line for line in err if "task failed" in line]
     assert len(failed) == 1 and "mux task failed (stimulus arctic): IsADirectoryError" in failed[0], p.stderr
     assert "Task(" not in p.stderr and "Compute Failed" not in p.stderr and "Traceback" not in p.stderr

@@ -102,7 +102,7 @@ def test_slurm_failure_is_one_line_exit_2_before_any_lock_or_manifest(tmp_path, 
     job = farm.make_job(tmp_path / "job", arctic)
     b = _fake_bin(tmp_path, **fakes)
     p = _farm_run(job, _env(tmp_path, os.pathsep.join(x for x in (str(b), path) if x)))
-    err = p.stderr.strip()
+    err = "\n".join(farm.own_lines(p.stderr))
     assert p.returncode == 2, err[-3000:]
     assert len(err.splitlines()) == 1 and err.startswith("avstim: error: "), err[-3000:]
     assert re.search(match, err), err
