@@ -397,11 +397,6 @@ def main(argv=None) -> int:
     after an interrupted Dr.Jit / OIDN computation sometimes ended it by SIGINT instead (exit
     status -2 rather than 143 for scancel)."""
     code = _main(argv)
-    if _SIGNAL["received"] is not None and code == 0:
-        # the KeyboardInterrupt was swallowed on the way out (a library's handler or cleanup caught
-        # it: a farm run SIGINTed right after its first frame exited 0 once, in a full test run under
-        # load): the run was still interrupted
-        code = _interrupted()
     if argv is None and _SIGNAL["received"] is not None:
         sys.stdout.flush()
         sys.stderr.flush()

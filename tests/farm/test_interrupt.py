@@ -28,6 +28,13 @@ def _group_alive(pgid: int) -> list[int]:
     return alive
 
 
+def _terminal_signals():
+    """The run's SIGINT/SIGTERM as a terminal gives them: a test run started in the background by a
+    non-interactive shell (``make test &``) inherits SIGINT ignored, which the CLI keeps on purpose
+    (tests/render/test_stimulus.py::test_a_signal_the_parent_ignores_stays_ignored)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
 @pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
 def test_interrupt_after_the_first_frame_is_one_line(tmp_path, arctic, farm, sig, code):
     from render.farm.manifest import Manifest
@@ -38,7 +45,7 @@ def test_interrupt_after_the_first_frame_is_one_line(tmp_path, arctic, farm, sig
                PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
     proc = subprocess.Popen([sys.executable, "-m", "render.cli", "farm", "run", str(job), "--workers", "2",
                              "--quiet"], env=env, cwd=job.parent, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
+                            text=True, start_new_session=True, preexec_fn=_terminal_signals)
     try:
         deadline = time.time() + 180
         manifest = out / "manifest.jsonl"  # the first finished frame recorded
