@@ -251,8 +251,7 @@ class FaceRenderer:
 
         self.denoise = presets.denoise_method(self.spec)
         self.sample_seed = presets.sample_seed_mode(self.spec)
-        self._denoiser = denoise.make(self.denoise, quality=presets.denoise_quality(self.spec)) \
-            if self.denoise != "off" else None
+        self._denoiser = denoise.make(self.denoise, quality=presets.denoise_quality(self.spec))  # None for 'off'
         self._guides = None
         self.last_raw = None  # the frame before denoising, of the last render_current
         self.denoise_summary = denoise_summary(self.spec, self._denoiser)
