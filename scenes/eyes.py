@@ -137,6 +137,11 @@ def eyeball(radius: float, n_seg: int = 64) -> dict:
     # sclera: polar angle from the limbus to the back pole (denser toward the front)
     th_l = math.atan2(rl, zl)
     th = th_l + (math.pi - 1e-3 - th_l) * np.linspace(0, 1, 40) ** 1.3
+    # behind 110 deg from the front the globe is inside the orbit (never seen, and the lids' cone
+    # check stops at COVER_CONE_DEG): 4 rings to the back pole instead of 15 (fewer triangles
+    # for the per-frame BVH rebuild; the visible rings are unchanged)
+    front = th[th < math.radians(110.0)]
+    th = np.r_[front, np.linspace(front[-1], math.pi - 1e-3, 5)[1:]]
     V = rings(r * np.sin(th), r * np.cos(th))
     N = V / np.linalg.norm(V, axis=1, keepdims=True)
     T = _grid_tris(len(th), n_seg)
@@ -159,7 +164,9 @@ def eyeball(radius: float, n_seg: int = 64) -> dict:
     out["cornea"] = (Vc, Nc, Tc, uvc)
     # iris: flat disc (to the globe's wall, so no gap at its rim), planar uv over [-wall, wall]^2
     wall, zi = d["iris_wall_r"], d["iris_z"]
-    rad = wall * np.linspace(0, 1, 24)[1:] ** 0.8
+    # a flat disc with planar uv and one normal: 3 rings shade exactly as 23 did (positions, uv and
+    # normal are linear over each triangle either way), with a sixth of the triangles
+    rad = wall * np.linspace(0, 1, 4)[1:]
     Vi = np.r_[[[0.0, 0.0, zi]], rings(rad, np.full(len(rad), zi))]
     Ni = np.tile([0.0, 0.0, 1.0], (len(Vi), 1))
     fan = np.stack([np.zeros(n_seg, np.int64), 1 + np.arange(n_seg), 1 + (np.arange(n_seg) + 1) % n_seg], -1)
