@@ -105,24 +105,30 @@ class OIDNDenoiser:
                 images[p.OIDN_IMAGE_NORMAL] = np.clip(_check_image("normal", normal, color.shape), -1.0, 1.0)
         elif normal is not None:
             raise AvstimError("denoise: a normal guide needs the albedo guide too (OIDN's RT filter)")
-        out = np.empty_like(color)
-        images[p.OIDN_IMAGE_OUTPUT] = out
         key = (color.shape, tuple(sorted(images)))
         flt = self._filter
-        if key != self._shape and self._shape is not None:
-            for name in (p.OIDN_IMAGE_ALBEDO, p.OIDN_IMAGE_NORMAL):
-                flt.unset_image(name)
-        for name, img in images.items():
-            flt.set_image(name, img, p.OIDN_FORMAT_FLOAT3)
-        flt.set_bool("hdr", True)
-        flt.set_bool("cleanAux", False)
-        flt.set_quality(self._quality)
-        flt.commit()
+        if key == self._shape:
+            # the same images as the last call: new contents in the buffers OIDN already holds
+            # (no commit, which re-plans the filter: ~5 ms a frame at 320x240)
+            for name, img in images.items():
+                np.copyto(self._keep[name], img)
+        else:
+            if self._shape is not None:
+                for name in (p.OIDN_IMAGE_ALBEDO, p.OIDN_IMAGE_NORMAL):
+                    flt.unset_image(name)
+            images = {name: img.copy() for name, img in images.items()}
+            images[p.OIDN_IMAGE_OUTPUT] = np.empty_like(color)
+            for name, img in images.items():
+                flt.set_image(name, img, p.OIDN_FORMAT_FLOAT3)
+            flt.set_bool("hdr", True)
+            flt.set_bool("cleanAux", False)
+            flt.set_quality(self._quality)
+            flt.commit()
+            self._keep = images  # OIDN holds pointers to these buffers
+            self._shape = key
         flt.execute()
         self._check("filter execution")
-        self._shape = key
-        self._keep = images  # OIDN holds pointers to these until the next call
-        return out
+        return self._keep[p.OIDN_IMAGE_OUTPUT].copy()
 
     def summary(self, guides=GUIDES) -> dict:
         import importlib.metadata as md

@@ -94,6 +94,26 @@ def test_one_thread_denoised_frames_are_bit_identical():
     assert same_as_raw == "0"  # it was denoised
 
 
+def test_a_reused_filter_gives_what_a_new_one_gives():
+    # the filter keeps its image buffers between calls (new contents, no commit): each call's result
+    # must be that of a fresh filter on the same input, and must not change with the next call
+    rng = np.random.default_rng(0)
+    frames = [(rng.random((H, W, 3), dtype=np.float32) * 2, rng.random((H, W, 3), dtype=np.float32),
+               rng.random((H, W, 3), dtype=np.float32) * 2 - 1) for _ in range(3)]
+    d = denoise.make("oidn", threads=1, quality="fast")
+    out = [d(*f) for f in frames]
+    kept = [o.copy() for o in out]
+    for f, o in zip(frames, out):
+        assert np.array_equal(o, denoise.denoise(*f, threads=1, quality="fast"))
+    assert all(np.array_equal(a, b) for a, b in zip(out, kept))  # not overwritten by later calls
+    assert not np.array_equal(out[0], out[1])
+    # another shape, then the first again
+    small = frames[0][0][:20, :30], frames[0][1][:20, :30], frames[0][2][:20, :30]
+    assert d(*small).shape == (20, 30, 3)
+    assert np.array_equal(d(*frames[2]), out[2])
+    d.close()
+
+
 def test_bad_fields_name_the_field_and_the_fix():
     with pytest.raises(AvstimError, match=r"scene field 'denoise' is 'nlm'.*oidn, off"):
         presets.get("perception", denoise="nlm")
