@@ -10,7 +10,8 @@ hits both alike.  Each run is ``python -m render.cli demo --quiet --out DIR`` in
 (the demo's own settings: the ARCTIC sentence, 100 frames, 320x240, the scene preset's spp);
 reported per run: the sidecar's ``seconds.total`` (rendering, what ``make demo`` prints), the
 process's wall time and its CPU time (user + system, all threads; ``resource.getrusage`` of the
-child), and the load average; then the medians and their ratios current / baseline.
+child), and the load average; then the medians and their ratios current / baseline, and the
+spread of the per-round ratios (each round's current run against the baseline run just before it).
 
 Baseline 97ee2bc is the code before the face merges of 2026-12-22 (MakeHuman face, raw 16 spp):
 "today's time" of issue 16.
@@ -81,6 +82,12 @@ def main(argv=None) -> int:
     for m in ("render_s", "wall_s", "cpu_s"):
         b, c = med["baseline"][m], med["current"][m]
         print(f"  {m:<9} {b:7.1f} / {c:7.1f}  ratio {c / b:.2f}  (issue 16 line: <= 1.50)")
+    # each round's own ratio (its baseline run and the current run right after it): steadier than the
+    # ratio of the medians when the machine's speed drifts between rounds
+    print("per-round ratios current / baseline (min, median, max):")
+    for m in ("render_s", "wall_s", "cpu_s"):
+        q = sorted(c[m] / b[m] for b, c in zip(res["baseline"], res["current"]))
+        print(f"  {m:<9} {q[0]:.2f}  {_median(q):.2f}  {q[-1]:.2f}")
     return 0
 
 
