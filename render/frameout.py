@@ -160,7 +160,8 @@ def run_frames(renderer, frames, vertices, seed, sink, *, measure=None, desc: st
 
     Returns seconds per phase, wall clock (``update``, ``mi_render``, ``outputs``, ``loop``) and
     process CPU time (``cpu_update``, ``cpu_mi_render``, ``cpu_outputs``; robust on a shared
-    machine), plus the sink's own phase wall times.
+    machine), plus the sink's own phase wall times and the renderer's (``guide_pass`` and
+    ``denoise``, parts of ``mi_render``, when it reports them).
     (Measured: running the sink on a worker thread while the next frame renders did not
     shorten frames on 2 cores — the GIL-holding EXR writer slowed the vertex update — so the
     loop is serial.)
@@ -170,6 +171,7 @@ def run_frames(renderer, frames, vertices, seed, sink, *, measure=None, desc: st
     frames = range(frames) if isinstance(frames, (int, np.integer)) else list(frames)
     keys = ("update", "mi_render", "outputs")
     t = {k: 0.0 for k in keys} | {f"cpu_{k}": 0.0 for k in keys}
+    phases0 = dict(getattr(renderer, "phase_seconds", {}))
     t_loop = time.perf_counter()
     for i in tqdm(frames, desc=desc, unit="frame", disable=not progress):
         w0, c0 = time.perf_counter(), time.process_time()
@@ -187,6 +189,7 @@ def run_frames(renderer, frames, vertices, seed, sink, *, measure=None, desc: st
             t[f"cpu_{k}"] += cb - ca
     t["loop"] = time.perf_counter() - t_loop
     t.update(getattr(sink, "seconds", {}))
+    t.update({k: v - phases0.get(k, 0.0) for k, v in getattr(renderer, "phase_seconds", {}).items()})
     return t
 
 

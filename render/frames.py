@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import time
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -254,6 +255,9 @@ class FaceRenderer:
         self._denoiser = denoise.make(self.denoise, quality=presets.denoise_quality(self.spec))  # None for 'off'
         self._guides = None
         self.last_raw = None  # the frame before denoising, of the last render_current
+        # wall seconds spent in the guide pass and the denoiser, summed over render_current calls
+        # (inside the frame loop's 'mi_render' phase; render.frameout.run_frames reports them)
+        self.phase_seconds = {"guide_pass": 0.0, "denoise": 0.0}
         self.denoise_summary = denoise_summary(self.spec, self._denoiser)
         if self._denoiser is not None:
             # a separate guide pass: the aov integrator wrapped around the path tracer made the
@@ -312,10 +316,15 @@ class FaceRenderer:
         if self._denoiser is None:
             dr.eval()
             return color
+        t0 = time.perf_counter()
         g = np.array(self._mi.render(self.scene, integrator=self._guides, spp=self._guide_spp(), seed=int(seed)),
                      dtype=np.float32)  # (H, W, 6): albedo, shading normal
         dr.eval()
-        return self._denoiser(color, g[..., :3], g[..., 3:6])
+        t1 = time.perf_counter()
+        out = self._denoiser(color, g[..., :3], g[..., 3:6])
+        self.phase_seconds["guide_pass"] += t1 - t0
+        self.phase_seconds["denoise"] += time.perf_counter() - t1
+        return out
 
 
     # ------------------------------------------------------------------ eyes (face.eyes, scans.eyes)

@@ -143,6 +143,8 @@ def test_high_frame_rates_and_rounded_spp_are_recorded(tmp_path, speech_wav, fac
     assert side["frame_count"] == 12 and side["fps"] == 60
     assert side["spp"] == 6 and side["inputs"]["scene"]["spp"] == 6  # multijitter renders a 2 x 3 grid
     assert side["bits"] == 10 and side["video_bits"] == 8
+    sec = side["seconds"]  # the guide pass and the denoiser's share of the render phase
+    assert 0 < sec["guide_pass"] and 0 < sec["denoise"] and sec["guide_pass"] + sec["denoise"] < sec["mi_render"]
     msgs = " ".join(r.getMessage() for r in caplog.records)
     assert "renders 6 samples per pixel" in msgs and "--bits 10 with video preset 'playback'" in msgs
     from render.exr import read_exr
