@@ -165,7 +165,7 @@ def eyeball(radius: float, n_seg: int = 64) -> dict:
     # iris: flat disc (to the globe's wall, so no gap at its rim), planar uv over [-wall, wall]^2
     wall, zi = d["iris_wall_r"], d["iris_z"]
     # a flat disc with planar uv and one normal: 3 rings shade exactly as 23 did (positions, uv and
-    # normal are linear over each triangle either way), with a sixth of the triangles
+    # normal are linear over each triangle either way), with a ninth of the triangles (320, was 2880)
     rad = wall * np.linspace(0, 1, 4)[1:]
     Vi = np.r_[[[0.0, 0.0, zi]], rings(rad, np.full(len(rad), zi))]
     Ni = np.tile([0.0, 0.0, 1.0], (len(Vi), 1))
