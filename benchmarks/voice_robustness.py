@@ -23,7 +23,6 @@ voice (the learning curve; N = 0 is the unadapted model).
 """
 
 import argparse
-import dataclasses
 import json
 import logging
 import sys
@@ -35,9 +34,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from estimation.models import load_closure_model, load_face_model, load_head_model, load_pca  # noqa: E402
-from estimation.train import (Dataset, list_ids, load_utterance, score_models, speech_inputs,  # noqa: E402
-                              split_ids)
-from estimation.voice import TEST_VOICES, change_gender, voice_report  # noqa: E402
+from estimation.train import (SAMPLE_RATE, Dataset, list_ids, load_utterance, score_models,  # noqa: E402
+                              split_ids, voice_copy)
+from estimation.voice import TEST_VOICES, voice_report  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "grid_s1"
 VOICES = {"own": None, **TEST_VOICES, "child": (1.30, 250.0, 1.0)}  # child: beyond the augmentation's range
@@ -52,16 +51,15 @@ def voiced_sets(data, ids, voices):
     names = fps = None
     for uid in ids:
         u, names, fps = load_utterance(data, uid)
-        x, sr = load_audio(u.audio_path, target_rate=16000)
+        x = load_audio(u.audio_path, target_rate=SAMPLE_RATE)[0]
         for v, p in voices.items():
             if p is None:
                 sets[v].append(u)
                 audio[v].append((x, u.f0))
                 continue
-            y = change_gender(x, sr, *p)
-            feats, mel, f0 = speech_inputs(y, sr, np.arange(u.markers.shape[0]) / fps)
-            sets[v].append(dataclasses.replace(u, id=f"{uid}~{v}", features=feats, mel=mel, f0=f0, voice=p))
-            audio[v].append((y, f0))
+            c, y = voice_copy(u, p, fps=fps, suffix=v, audio=x)
+            sets[v].append(c)
+            audio[v].append((y, c.f0))
     return {v: Dataset(us, names, fps, {"data_dir": str(data)}) for v, us in sets.items()}, audio
 
 

@@ -23,12 +23,12 @@ import logging
 import shutil
 from pathlib import Path
 
-
 from render.errors import AvstimError
 
-from .finetune import ADAPT_PARAMS, fine_tune  # noqa: F401  (re-exported: estimation.adapt.fine_tune)
+from .finetune import ADAPT_PARAMS, fine_tune
 
 log = logging.getLogger(__name__)
+
 
 def adapt_models(ds, models_dir=None, *, seed: int = 0, **params) -> dict:
     """Fine-tuned copies of the stored default face model (and closure head) on the dataset ``ds``

@@ -207,14 +207,13 @@ def speech_inputs(audio: np.ndarray, sr: float, times: np.ndarray):
     return feats, mel, f0
 
 
-def load_utterance(data_dir, uid: str, *, voice: tuple | None = None) -> tuple[Utterance, tuple[str, ...], float]:
+def load_utterance(data_dir, uid: str) -> tuple[Utterance, tuple[str, ...], float]:
     """One recording: ``<uid>.npz`` (motion) + ``<uid>.flac`` (audio) of ``data_dir``.
 
     Frames whose markers or head pose hold NaN/inf are marked invalid (masked in
     training and scoring).  Raises :class:`AvstimError` for missing fields, arrays
-    whose frame counts disagree, or audio much shorter than the motion.  ``voice``
-    (formant ratio, pitch median Hz (0: keep), pitch range) changes the audio's voice first
-    (:func:`estimation.voice.change_gender`, needs parselmouth); the motion stays the recording's.
+    whose frame counts disagree, or audio much shorter than the motion (a voice-changed copy:
+    :func:`voice_copy`).
     """
     data_dir = Path(data_dir)
     npz = data_dir / f"{uid}.npz"
@@ -279,12 +278,8 @@ def load_utterance(data_dir, uid: str, *, voice: tuple | None = None) -> tuple[U
                           f"({(T - 1) / fps:.3f} s); audio and motion must cover the same time - trim the motion "
                           "or supply the full recording")
     warn_clipping(audio, str(flac))
-    if voice is not None:
-        from .voice import change_gender
-
-        audio = change_gender(audio, sr, *voice)
     feats, mel, f0 = speech_inputs(audio, sr, np.arange(T) / fps)
-    return Utterance(uid, feats, f0, markers, pose, valid, mel, words, word_times, str(flac), voice), names, fps
+    return Utterance(uid, feats, f0, markers, pose, valid, mel, words, word_times, str(flac)), names, fps
 
 
 def load_dataset(data_dir, ids=None, *, progress: bool = True, augment: int = 0, seed: int = 0) -> Dataset:
@@ -318,24 +313,34 @@ def load_dataset(data_dir, ids=None, *, progress: bool = True, augment: int = 0,
     return Dataset(utts + copies, names, fps, meta)
 
 
-def voice_copies(u: Utterance, n: int, *, seed: int = 0, fps: float = 25.0) -> list[Utterance]:
-    """``n`` copies of utterance ``u`` whose audio (``u.audio_path``) is voice-changed
-    (:func:`estimation.voice.change_gender`) to voices drawn by :func:`estimation.voice.random_voice` from a
-    generator seeded by ``seed`` and the utterance id (the same copies on every run); the motion is ``u``'s."""
+def voice_copy(u: Utterance, voice: tuple, *, fps: float = 25.0, suffix: str = "voice",
+               audio: np.ndarray | None = None) -> tuple[Utterance, np.ndarray]:
+    """Utterance ``u`` with its audio voice-changed to ``voice`` = (formant ratio, pitch median Hz (0: keep),
+    pitch range) (:func:`estimation.voice.change_gender`, needs parselmouth): id ``<id>~<suffix>``, the
+    features from the changed audio, the motion ``u``'s.  ``audio``: ``u``'s audio at :data:`SAMPLE_RATE`
+    (default: read from ``u.audio_path``).  Returns (the copy, its audio)."""
     import dataclasses
+
+    from .voice import change_gender
+
+    if audio is None:
+        audio = load_audio(u.audio_path, target_rate=SAMPLE_RATE)[0]
+    y = change_gender(audio, SAMPLE_RATE, *voice)
+    feats, mel, f0 = speech_inputs(y, SAMPLE_RATE, np.arange(u.markers.shape[0]) / fps)
+    return dataclasses.replace(u, id=f"{u.id}~{suffix}", features=feats, mel=mel, f0=f0, voice=tuple(voice)), y
+
+
+def voice_copies(u: Utterance, n: int, *, seed: int = 0, fps: float = 25.0) -> list[Utterance]:
+    """``n`` :func:`voice_copy` s of utterance ``u`` (ids ``<id>~voice<k>``) to voices drawn by
+    :func:`estimation.voice.random_voice` from a generator seeded by ``seed`` and the utterance id (the same
+    copies on every run)."""
     import zlib
 
-    from .voice import change_gender, random_voice
+    from .voice import random_voice
 
     rng = np.random.default_rng([int(seed), zlib.crc32(u.id.encode())])
-    audio, sr = load_audio(u.audio_path, target_rate=SAMPLE_RATE)
-    times = np.arange(u.markers.shape[0]) / fps
-    out = []
-    for k in range(int(n)):
-        v = random_voice(rng)
-        feats, mel, f0 = speech_inputs(change_gender(audio, sr, *v), sr, times)
-        out.append(dataclasses.replace(u, id=f"{u.id}~voice{k}", features=feats, mel=mel, f0=f0, voice=v))
-    return out
+    audio = load_audio(u.audio_path, target_rate=SAMPLE_RATE)[0]
+    return [voice_copy(u, random_voice(rng), fps=fps, suffix=f"voice{k}", audio=audio)[0] for k in range(int(n))]
 
 
 def inner_indices(names) -> tuple[int, ...]:
@@ -483,7 +488,7 @@ def train_models(ds: Dataset, *, face_methods=FACE_METHODS, head_methods=HEAD_ME
     (:func:`load_dataset` with ``augment``) included; the PCA, the closure head and the face methods
     on the original recordings, except, with ``augment_face``, the networks (:data:`AUGMENTED_FACE_METHODS`):
     they train on the copies too and are then fine-tuned on the originals
-    (:func:`estimation.adapt.fine_tune` with :data:`OWN_VOICE_TUNING`).  Measured on the grid_s1 held-out
+    (:func:`estimation.finetune.fine_tune` with :data:`OWN_VOICE_TUNING`).  Measured on the grid_s1 held-out
     split (``benchmarks/voice_robustness.py``): the copies alone lift r_T under the issue's four Praat voices
     from 0.780-0.868 to 0.859-0.869 but lower the talker's own /b/-/g/ contrast from 0.80x to 0.68x of the
     measured one (bilabial closures 95.5 -> 91.4 % with the closure head on them too); the fine-tuning on
@@ -518,7 +523,7 @@ def train_models(ds: Dataset, *, face_methods=FACE_METHODS, head_methods=HEAD_ME
 
 AUGMENT_COPIES = 3  # voice-changed copies of every training utterance (estimate train --augment)
 AUGMENTED_FACE_METHODS = ("context-mlp",)  # the face methods trained on the voice copies (train_models)
-#: the own-voice fine-tuning after the voice copies (estimation.adapt.fine_tune's arguments)
+#: the own-voice fine-tuning after the voice copies (estimation.finetune.fine_tune's arguments)
 OWN_VOICE_TUNING = {"max_epochs": 16, "pull": 1e-2, "learning_rate": 3e-4, "val_fraction": 0.1, "patience": 4}
 
 
@@ -571,7 +576,7 @@ def train_all(data_dir, out_dir, *, holdout: float = 0.0, face_methods=FACE_METH
     originals = [u for u in ds.utterances if u.voice is None]
     meta = {**feature_meta(), "fps": ds.fps, "n_utterances": len(originals),
             "marker_names": list(ds.marker_names), "data": Path(data_dir).name, "holdout": holdout}
-    face_aug = ds.meta.get("augment") if augment_face and "context-mlp" in models["face"] else None
+    face_aug = ds.meta.get("augment") if augment_face and set(AUGMENTED_FACE_METHODS) & set(models["face"]) else None
     out = {}
     if face_methods:  # the PCA and closure head belong to the face models
         lips = INNER_GAP_MARKERS if has_inner_lips(ds.marker_names) else LIP_MARKERS

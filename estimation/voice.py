@@ -1,4 +1,4 @@
-"""Voice changes, vocal-tract-length normalisation (VTLN) and the voice-distance report.
+"""Voice changes, the formant ratio of a voice and the voice-distance report.
 
 The shipped face models were trained on one talker (GRID s1).  Another voice - a woman's, a
 child's, a shorter or longer vocal tract - moves the formants, and with them the LSP and mel
@@ -13,10 +13,6 @@ hold up and what tells a user when a voice is far off:
   louder half of the frames, spectral tilt removed) with the reference's.  A formant ratio
   ``alpha`` moves every formant from ``F`` to ``alpha F``, i.e. shifts the log spectrum by
   ``log alpha``; the grid step is 1/96 octave (0.7 %), refined by a parabola.
-* :func:`warp_frequency`: the piecewise-linear VTLN warp (as in Kaldi): ``f / alpha`` up to a cut
-  at 0.8 Nyquist x min(1, alpha), then linear to the Nyquist frequency (so the warped band still
-  spans 0 .. Nyquist).  :func:`warped_log_mel` and :func:`warp_lsp` apply it to the face-model
-  inputs: a voice with formant ratio ``alpha`` is mapped back onto the reference talker's axis.
 * :func:`voice_report`: median F0 and the estimated formant ratio of an input against the training
   range stored with the models (``meta["voice"]`` of the face PCA), with a warning when outside.
 
@@ -32,7 +28,6 @@ import numpy as np
 from render.errors import AvstimError
 
 from .features import PRE_EMPHASIS, RMS_FLOOR, _framed
-from .spectral import _hz_to_mel, _mel_to_hz
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +44,6 @@ LTAS_STEP_OCT = 1.0 / 96
 LTAS_GRID_HZ = 150.0 * 2.0 ** (np.arange(int(np.log2(6000 / 150) / LTAS_STEP_OCT) + 1) * LTAS_STEP_OCT)
 WARP_SEARCH = (0.8, 1.35)  # the formant ratios warp_factor searches
 WARP_PRIOR = 0.5  # warp_factor's penalty on (log2 alpha)^2, subtracted from the correlation
-WARP_CUT = 0.8  # of the Nyquist frequency: where the warp turns to meet the band edge
 
 
 def require_parselmouth():
@@ -167,59 +161,6 @@ def _shift_corr(s: np.ndarray, r: np.ndarray, k: int) -> float:
     a, b = a - a.mean(), b - b.mean()
     den = np.sqrt(np.sum(a * a) * np.sum(b * b))
     return float(np.sum(a * b) / den) if den > 0 else float("nan")
-
-
-# -- the VTLN warp of the face-model inputs ------------------------------------------------------------------
-def warp_frequency(f: np.ndarray, alpha: float, nyquist: float) -> np.ndarray:
-    """Frequencies ``f`` (Hz) of a voice with formant ratio ``alpha`` on the reference talker's axis:
-    ``f / alpha`` below ``WARP_CUT * nyquist * min(1, alpha)``, then linear to (nyquist, nyquist)."""
-    f = np.asarray(f, dtype=np.float64)
-    cut = WARP_CUT * nyquist * min(1.0, alpha)
-    g_cut = cut / alpha
-    hi = g_cut + (f - cut) * (nyquist - g_cut) / (nyquist - cut)
-    return np.where(f <= cut, f / alpha, hi)
-
-
-def warped_log_mel(audio: np.ndarray, sample_rate: float, frame_times: np.ndarray, alpha: float, *,
-                   n_mels: int = 40, window_s: float = 0.025, offsets_s=(-0.015, -0.005, 0.005, 0.015),
-                   n_fft: int = 512, fmin: float = 50.0, fmax: float = 8000.0, floor: float = 1e-8) -> np.ndarray:
-    """:func:`estimation.spectral.log_mel_features` (same arguments, (T, len(offsets_s) * n_mels)) with the
-    filterbank's triangles evaluated on the warped frequency of every FFT bin (:func:`warp_frequency`):
-    alpha = 1 gives the unwarped features."""
-    from .spectral import log_mel_features, mel_filterbank
-
-    if abs(alpha - 1.0) < 1e-9:
-        return log_mel_features(audio, sample_rate, frame_times, n_mels=n_mels, window_s=window_s,
-                                offsets_s=offsets_s, n_fft=n_fft, fmin=fmin, fmax=fmax, floor=floor)
-    fmax = float(min(fmax, sample_rate / 2))
-    mel_filterbank(int(n_mels), int(n_fft), float(sample_rate), float(fmin), fmax)  # validates the settings
-    edges = _mel_to_hz(np.linspace(_hz_to_mel(fmin), _hz_to_mel(fmax), n_mels + 2))
-    f = warp_frequency(np.arange(n_fft // 2 + 1) * sample_rate / n_fft, alpha, sample_rate / 2)
-    lo, mid, hi = edges[:-2, None], edges[1:-1, None], edges[2:, None]
-    fb = np.maximum(0.0, np.minimum((f - lo) / (mid - lo), (hi - f) / (hi - mid)))
-    audio = np.asarray(audio, dtype=np.float64)
-    n_win = int(round(window_s * sample_rate))
-    win = np.hanning(n_win + 2)[1:-1]
-    pre = np.concatenate([audio[:1], audio[1:] - PRE_EMPHASIS * audio[:-1]])
-    out = []
-    for off in offsets_s:
-        centres = np.round((np.asarray(frame_times, dtype=np.float64) + float(off)) * sample_rate).astype(np.int64)
-        power = np.abs(np.fft.rfft(_framed(pre, centres - n_win // 2, n_win) * win, int(n_fft), axis=1)) ** 2
-        out.append(np.log(power @ fb.T + floor))
-    return np.concatenate(out, axis=1)
-
-
-def warp_lsp(features: np.ndarray, alpha: float) -> np.ndarray:
-    """LSP + log RMS features (T, p + 1) with the LSP frequencies (rad) of the non-silent frames mapped by
-    :func:`warp_frequency` (silent frames keep the neutral LSP; log RMS unchanged)."""
-    x = np.array(features, dtype=np.float64)
-    if x.ndim != 2 or x.shape[1] < 2:
-        raise AvstimError(f"warp_lsp: features have shape {x.shape}; expected (T, p + 1)")
-    if abs(alpha - 1.0) < 1e-9:
-        return x
-    live = x[:, -1] > np.log(RMS_FLOOR) + 1e-9
-    x[live, :-1] = warp_frequency(x[live, :-1], alpha, np.pi)
-    return x
 
 
 # -- how far a voice lies from the training talker(s) ---------------------------------------------------------

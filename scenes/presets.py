@@ -42,10 +42,11 @@ _BASE = {
     # error: multijitter 0.18-0.19x, stratified 0.28x.  multijitter also takes any spp
     # (stratified/ldsampler round to squares / powers of 2).  16 spp multijitter has lower
     # error than 64 spp independent, hence spp 16 (raw).  Denoised, 12 since 2026-12-23 (with
-    # max_depth 4, OIDN 'fast' and 1-spp guides: the demo within 1.5x the time of the demo before
-    # the hero face, benchmarks/demo_time.py; quality from benchmarks/temporal_noise.py,
-    # docs/denoising.md: FLIP vs 1024 spp 0.0310 against 0.0262 for 16 spp / depth 5 / 'high' /
-    # 4-spp guides and 0.0361 for raw 16-spp frames).  Against Blender Cycles 3.4.1 (Debian, CPU,
+    # max_depth 4, OIDN 'fast' and 1-spp guides: the demo about 1.5x the time of the demo before
+    # the hero face, median of 10 rounds 1.48x, benchmarks/demo_time.py and README; quality from
+    # benchmarks/temporal_noise.py, docs/denoising.md: FLIP vs 1024 spp 0.0310 against 0.0262 for
+    # 16 spp / depth 5 / 'high' / 4-spp guides and 0.0361 for raw 16-spp frames).  Against Blender
+    # Cycles 3.4.1 (Debian, CPU,
     # same mesh/camera/lights, 2026-12-16, same benchmark, error relative to each renderer's
     # own 1024-spp reference): CPU time to reach Cycles' 64-spp RMSE was 0.43x Cycles' for
     # multijitter with the ambient weight 0.1 (the default), 0.55x with weight 1, 0.46x

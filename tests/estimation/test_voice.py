@@ -1,4 +1,4 @@
-"""Voice changes, VTLN normalisation, the voice-distance report and adaptation (issue 17, items 1-2)."""
+"""Voice changes, the formant ratio, the voice-distance report and adaptation (issue 17, items 1-2)."""
 
 import json
 import logging
@@ -35,38 +35,14 @@ def _vowels(formants_scale=1.0, f0=120.0, seconds=2.0, seed=0):
     return 0.5 * out / np.max(np.abs(out))
 
 
-def _centred(m):
-    return m - m.mean(axis=0)
-
-
-def test_warp_factor_finds_a_formant_shift_and_the_warp_undoes_it():
-    """Normalisation invariance: a synthetic voice with every formant x1.15 is estimated at ~1.15 (and x0.9
-    at ~0.9) against the unshifted one, and the VTLN-warped log mel energies of the shifted voice lie much
-    closer to the unshifted voice's than the unwarped ones."""
-    ref_audio = _vowels(1.0)
-    ref = V.ltas(ref_audio, SR)
-    times = np.arange(10, 40) / 25.0
-    m_ref = V.warped_log_mel(ref_audio, SR, times, 1.0)
+def test_warp_factor_finds_a_formant_shift():
+    """A synthetic voice with every formant x1.15 is estimated at ~1.15 (and x0.9 at ~0.9) against the
+    unshifted one."""
+    ref = V.ltas(_vowels(1.0), SR)
     for scale in (1.15, 0.9):
-        shifted = _vowels(scale, f0=120.0 * scale)
-        alpha = V.warp_factor(V.ltas(shifted, SR), ref, prior=0.0)
+        alpha = V.warp_factor(V.ltas(_vowels(scale, f0=120.0 * scale), SR), ref, prior=0.0)
         assert alpha == pytest.approx(scale, rel=0.03)
-        raw = np.mean((_centred(V.warped_log_mel(shifted, SR, times, 1.0)) - _centred(m_ref)) ** 2)
-        warped = np.mean((_centred(V.warped_log_mel(shifted, SR, times, alpha)) - _centred(m_ref)) ** 2)
-        assert warped < 0.6 * raw
     assert V.warp_factor(ref, ref) == pytest.approx(1.0, abs=1e-3)
-
-
-def test_warp_frequency_is_monotone_and_keeps_the_band():
-    f = np.linspace(0, 8000, 801)
-    for a in (0.8, 1.0, 1.2):
-        g = V.warp_frequency(f, a, 8000.0)
-        assert np.all(np.diff(g) > 0) and g[0] == 0 and g[-1] == pytest.approx(8000.0)
-        assert g[100] == pytest.approx(f[100] / a)
-    feats = np.column_stack([np.tile(np.linspace(0.3, 2.8, 10), (4, 1)), [-3.0, -3.0, np.log(V.RMS_FLOOR), -2.0]])
-    w = V.warp_lsp(feats, 1.2)
-    assert np.all(w[[0, 1, 3], :10] < feats[[0, 1, 3], :10]) and np.array_equal(w[2], feats[2])
-    assert np.array_equal(w[:, 10], feats[:, 10]) and np.all(np.diff(w[:, :10], axis=1) > 0)
 
 
 def test_change_gender_keeps_the_duration_and_sets_the_pitch():
@@ -87,7 +63,6 @@ def test_change_gender_keeps_the_duration_and_sets_the_pitch():
     (lambda: V.change_gender(np.zeros(SR), SR, 3.0), "ratio in"),
     (lambda: V.warp_factor(np.zeros(10), np.zeros(11)), "expected matching"),
     (lambda: V.ltas(np.zeros((10, 2)), SR), "expected mono"),
-    (lambda: V.warp_lsp(np.zeros(5), 1.1), r"expected \(T, p \+ 1\)"),
     (lambda: V.training_profile([None], [np.zeros(3)]), "no utterance with enough"),
 ])
 def test_bad_input_is_one_clear_error(call, match):
@@ -175,13 +150,13 @@ def test_adapt_on_25_utterances_of_a_new_voice_beats_the_unadapted_model(grid_di
     pytest.importorskip("parselmouth")
     from estimation.adapt import adapt_models
     from estimation.models import MODELS_DIR
-    from estimation.train import Dataset, list_ids, load_models, load_utterance, score_models
+    from estimation.train import Dataset, list_ids, load_models, load_utterance, score_models, voice_copy
 
     voice = (1.3, 250.0, 1.0)
     utts, names, fps = [], None, None
     for uid in list_ids(grid_dir)[:40]:
-        u, names, fps = load_utterance(grid_dir, uid, voice=voice)
-        utts.append(u)
+        u, names, fps = load_utterance(grid_dir, uid)
+        utts.append(voice_copy(u, voice, fps=fps, suffix="child")[0])
     adapt_set, test_set = Dataset(utts[:25], names, fps), Dataset(utts[25:], names, fps)
     shipped = load_models(face_methods=("context-mlp",), head_methods=())
     before = score_models(test_set, shipped)["methods"]["context-mlp"]["r_T_without_closure"]
