@@ -68,3 +68,22 @@ def write_png(path: str | os.PathLike, rgb: np.ndarray) -> Path:
             for packet in s.encode():
                 out.mux(packet)
     return path
+
+
+def image_size(path: str | os.PathLike, *, what: str = "image") -> tuple[int, int]:
+    """(width, height) of a PNG / JPEG from its header (FFmpeg's stream parameters; nothing is
+    decoded).  Raises :class:`AvstimError` naming the file when it is missing or unreadable."""
+    import av
+
+    path = Path(path)
+    if not path.is_file():
+        raise AvstimError(f"{path}: {what} file not found; pass an existing PNG or JPEG file")
+    try:
+        with av.open(str(path)) as c:
+            cc = c.streams.video[0].codec_context
+            w, h = int(cc.width), int(cc.height)
+    except (av.FFmpegError, IndexError, ValueError, OSError) as exc:
+        raise AvstimError(f"{path}: cannot read the {what} ({exc.__class__.__name__}); use PNG or JPEG") from None
+    if w < 1 or h < 1:
+        raise AvstimError(f"{path}: cannot read the {what} (its header gives no picture size); use PNG or JPEG")
+    return w, h
