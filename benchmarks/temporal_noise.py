@@ -90,6 +90,14 @@ OPTIONS = {
     "oidn12-fast-rr3-d4-guide2-fixed": (12, "oidn", {**_FIXED, "rr_depth": 3, "max_depth": 4},
                                         {"quality": "fast", "guide_spp": 2}),
     "oidn12-fast-d4-guide1-fixed": (12, "oidn", {**_FIXED, "max_depth": 4}, {"quality": "fast", "guide_spp": 1}),
+    # the skin maps' lookups chosen by texel density (render.texfilter: the nearest texel where the frame
+    # minifies them 2x or more, as at 320x240), and the same at another fixed seed (sampling noise)
+    "oidn12-fast-d4-guide1-auto-fixed": (12, "oidn", {**_FIXED, "max_depth": 4, "texture_filter": "auto"},
+                                         {"quality": "fast", "guide_spp": 1}),
+    "oidn12-fast-d4-guide2-auto-fixed": (12, "oidn", {**_FIXED, "max_depth": 4, "texture_filter": "auto"},
+                                         {"quality": "fast", "guide_spp": 2}),
+    "oidn12-fast-d4-guide4-auto-fixed": (12, "oidn", {**_FIXED, "max_depth": 4, "texture_filter": "auto"},
+                                         {"quality": "fast", "guide_spp": 4}),
     "oidn16-fast-rr2-d3-fixed": (16, "oidn", {**_FIXED, "rr_depth": 2, "max_depth": 3}, {"quality": "fast"}),
     "oidn16-fast-rr1-d4-fixed": (16, "oidn", {**_FIXED, "rr_depth": 1, "max_depth": 4}, {"quality": "fast"}),
 }
@@ -107,9 +115,9 @@ def load() -> tuple[float, float, float]:
 
 def _pinned(denoise, overrides, denoiser_kw) -> dict:
     """The option's scene overrides with what its name leaves out pinned to the values the names
-    meant before those fields existed: Russian roulette from depth 5 (Mitsuba's default) and, when
-    denoised, OIDN quality 'high'."""
-    out = {"rr_depth": 5, **(overrides or {})}
+    meant before those fields existed: Russian roulette from depth 5 (Mitsuba's default), bilinear
+    skin-map lookups and, when denoised, OIDN quality 'high'."""
+    out = {"rr_depth": 5, "texture_filter": "bilinear", **(overrides or {})}
     if denoise != "off":
         out.setdefault("denoise_quality", (denoiser_kw or {}).get("quality", "high"))
     return out

@@ -36,7 +36,9 @@ log = logging.getLogger(__name__)
 GUIDES = ("albedo", "normal")
 # Mitsuba `aov` integrator string for the guides: first-hit albedo and shading normal (world space)
 AOV_SPEC = "albedo:albedo,nn:sh_normal"
-GUIDE_SPP = 1  # samples per pixel of the guide pass (at most the frame's spp); 4 until 2026-12-23 (docs/denoising.md)
+# samples per pixel of the guide pass (at most the frame's spp): 4 until 2026-12-23, then 1; 2 with
+# the nearest-texel skin maps (the last change of 2026-12-23) (render.texfilter; docs/denoising.md)
+GUIDE_SPP = 2
 
 
 def _check_image(name: str, a, shape=None) -> np.ndarray:

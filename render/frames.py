@@ -87,10 +87,12 @@ def face_files(face: FaceModel, face_path) -> list:
     return files
 
 
-def face_materials(face: FaceModel, *, materials: dict | None = None, base_dir=None) -> tuple[dict, dict]:
+def face_materials(face: FaceModel, *, materials: dict | None = None, base_dir=None,
+                   filters: dict | None = None) -> tuple[dict, dict]:
     """(material dict per part for ``mi.load_dict``, summary for the sidecar) of a face model
     with the per-job options ``materials`` ({"skin": "surface" | "subsurface", "iris": name | rgb});
-    a missing texture or a bad iris colour fails here, before anything is loaded."""
+    a missing texture or a bad iris colour fails here, before anything is loaded; ``filters``:
+    the skin maps' lookups ({kind: 'bilinear' | 'nearest'}, :func:`render.texfilter.choose`)."""
     opts = dict(materials or {})
     skin_mode = opts.pop("skin", "surface")
     iris = opts.pop("iris", None)
@@ -100,12 +102,32 @@ def face_materials(face: FaceModel, *, materials: dict | None = None, base_dir=N
         eyes.iris_rgb(iris)  # a bad colour fails before anything is loaded
     uv, textures = face_textures(face, base_dir)
     has_uv = uv is not None or getattr(face, "face_uv", None) is not None
-    part_bsdfs = {part: mats.for_part(part, mode=skin_mode, textures=textures, has_uv=has_uv)
+    part_bsdfs = {part: mats.for_part(part, mode=skin_mode, textures=textures, has_uv=has_uv, filters=filters)
                   if part == "skin" else mats.for_part(part) for part in face.part_names}
     summary = {"skin": skin_mode, "skin_source": "textures" if textures.get("albedo") else
                f"measured reflectance {mats.SKIN_SPECTRUM[1]!r} ({mats.SKIN_SPECTRUM[0]})", "textures": textures,
                "parts": {p: d["type"] for p, d in part_bsdfs.items()}}
     return part_bsdfs, summary
+
+
+def skin_texture_filters(face: FaceModel, spec: dict, base_dir=None, skin_mode: str = "surface") -> tuple[dict, dict]:
+    """The skin maps' lookups under the spec's ``texture_filter`` (:func:`render.texfilter.choose`,
+    measured on the face at rest): ({kind: 'bilinear' | 'nearest'}, summary for the sidecar)."""
+    from render import texfilter
+
+    mode = presets.texture_filter(spec)
+    uv, tex = face_textures(face, base_dir)
+    tex = {k: v for k, v in tex.items() if v}
+    parts = list(face.part_names)
+    if not tex or skin_mode != "surface" or "skin" not in parts:
+        return {}, {"mode": mode, "maps": {}}
+    sel = face.face_part == parts.index("skin")
+    tris = face.faces[sel]
+    corner = getattr(face, "face_uv", None)
+    corner = corner[sel] if corner is not None else (uv[tris] if uv is not None else None)
+    if corner is None:  # textures without uv fail in face_materials; nothing to measure here
+        return {}, {"mode": mode, "maps": {}}
+    return texfilter.choose(spec, face.vertices, tris, corner, tex)
 
 
 def frame_seed_rule(spec: dict, per_frame: str, **ids) -> dict:
@@ -187,6 +209,9 @@ class FaceRenderer:
         self.info = backend.init("rgb")
         mi = backend.mitsuba("rgb")
         self._mi = mi
+        filters, self.material_summary["texture_filter"] = skin_texture_filters(face, self.spec, base_dir, skin_mode)
+        if any(f != "bilinear" for f in filters.values()):
+            part_bsdfs, _ = face_materials(face, materials=materials, base_dir=base_dir, filters=filters)
         # split the model into one mesh per part (own BSDF each)
         self._parts = []
         shapes = {}

@@ -39,6 +39,8 @@ import logging
 
 import numpy as np
 
+from scenes.presets import camera_projector
+
 from render.errors import AvstimError
 
 log = logging.getLogger(__name__)
@@ -57,31 +59,6 @@ def _rigid(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, md - ms @ R.T
 
 
-def camera_projector(spec: dict):
-    """A function (P, 3) world mm -> (P, 2) pixel coordinates (x right, y down, pixel centres at
-    +0.5) and depth (P,), for the perspective camera of a scene spec (:mod:`scenes.presets`)."""
-    from scenes import presets
-
-    cam = spec["camera"]
-    o = presets.camera_origin(spec)
-    fwd = np.asarray(cam["target"], float) - o
-    fwd /= np.linalg.norm(fwd)
-    left = np.cross([0.0, 1.0, 0.0], fwd)
-    left /= np.linalg.norm(left)
-    up = np.cross(fwd, left)
-    W, H = int(spec["width"]), int(spec["height"])
-    tan = np.tan(np.radians(presets.fov_deg(spec)) / 2.0)
-
-    def project(P):
-        d = np.asarray(P, float) - o
-        z = d @ fwd
-        x = (d @ left) / (z * tan)
-        y = (d @ up) / (z * tan)
-        return np.stack([W / 2.0 * (1.0 - x), H / 2.0 - y * W / 2.0], axis=-1), z
-
-    return project
-
-
 def raster(tris: np.ndarray, x0: int, y0: int, w: int, h: int, where: np.ndarray | None = None) -> np.ndarray:
     """(h, w) bool coverage of the pixel centres (x0 + i + 0.5, y0 + j + 0.5) by 2-D triangles
     tris (T, 3, 2) in pixel coordinates: each triangle tests the pixels of its own bounding box
@@ -93,27 +70,35 @@ def raster(tris: np.ndarray, x0: int, y0: int, w: int, h: int, where: np.ndarray
         return mask
     lo = np.floor(tris.min(1) - 0.5).astype(np.int64)
     hi = np.ceil(tris.max(1) - 0.5).astype(np.int64)
-    lo = np.maximum(lo, [x0, y0])
-    hi = np.minimum(hi, [x0 + w - 1, y0 + h - 1])
-    n = np.clip(hi - lo + 1, 0, None)
+    np.maximum(lo, [x0, y0], out=lo)
+    np.minimum(hi, [x0 + w - 1, y0 + h - 1], out=hi)
+    n = hi - lo + 1
     keep = (n > 0).all(1)
     tris, lo, n = tris[keep], lo[keep], n[keep]
     cnt = n[:, 0] * n[:, 1]
-    if cnt.sum() == 0:
+    total = int(cnt.sum())
+    if total == 0:
         return mask
+    # barycentric coordinates as affine functions of the pixel centre q, per triangle:
+    # l = A qx + B qy + C (degenerate triangles: NaN, never inside); half the work per pixel of
+    # evaluating them from the corners (the mouth table's cost per frame)
+    a, b, c = tris[:, 0], tris[:, 1], tris[:, 2]
+    den = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
+    inv = np.where(np.abs(den) > 1e-12, 1.0 / np.where(den == 0, 1.0, den), np.nan)
+    A1, B1 = (b[:, 1] - c[:, 1]) * inv, (c[:, 0] - b[:, 0]) * inv
+    A2, B2 = (c[:, 1] - a[:, 1]) * inv, (a[:, 0] - c[:, 0]) * inv
+    C1, C2 = -(A1 * c[:, 0] + B1 * c[:, 1]), -(A2 * c[:, 0] + B2 * c[:, 1])
     tid = np.repeat(np.arange(len(tris)), cnt)
-    k = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-    px = lo[tid, 0] + k % n[tid, 0]
-    py = lo[tid, 1] + k // n[tid, 0]
+    k = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    nx = n[tid, 0]
+    px = lo[tid, 0] + k % nx
+    py = lo[tid, 1] + k // nx
     if where is not None:
         sel = where[py - y0, px - x0]
         tid, px, py = tid[sel], px[sel], py[sel]
-    a, b, c = tris[tid, 0], tris[tid, 1], tris[tid, 2]
     qx, qy = px + 0.5, py + 0.5
-    den = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
-    den = np.where(np.abs(den) > 1e-12, den, np.nan)
-    l1 = ((b[:, 1] - c[:, 1]) * (qx - c[:, 0]) + (c[:, 0] - b[:, 0]) * (qy - c[:, 1])) / den
-    l2 = ((c[:, 1] - a[:, 1]) * (qx - c[:, 0]) + (a[:, 0] - c[:, 0]) * (qy - c[:, 1])) / den
+    l1 = A1[tid] * qx + B1[tid] * qy + C1[tid]
+    l2 = A2[tid] * qx + B2[tid] * qy + C2[tid]
     inside = (l1 >= 0) & (l2 >= 0) & (l1 + l2 <= 1)
     mask[py[inside] - y0, px[inside] - x0] = True
     return mask

@@ -75,18 +75,20 @@ def skin_reflectance_spectrum() -> dict:
             "values": ", ".join(f"{v:.6f}" for v in sd.values)}
 
 
-def _texture(path, *, raw: bool, what: str, where: str) -> dict:
+def _texture(path, *, raw: bool, what: str, where: str, filter_type: str = "bilinear") -> dict:
     p = Path(path)
     if not p.is_file():
         raise AvstimError(f"{where}: {what} texture {p} not found; fix the face model's 'textures' "
                           f"entry or remove it to use the measured skin reflectance")
-    return {"type": "bitmap", "filename": str(p), "raw": raw, "filter_type": "bilinear"}
+    return {"type": "bitmap", "filename": str(p), "raw": raw, "filter_type": filter_type}
 
 
 def skin(*, mode: str = "surface", textures: dict | None = None, has_uv: bool = False,
-         spectral: bool = False, where: str = "face model") -> dict:
+         spectral: bool = False, where: str = "face model", filters: dict | None = None) -> dict:
     """The skin material dict (see the module docstring); ``textures`` maps 'albedo',
-    'specular', 'normal' to image paths (already resolved)."""
+    'specular', 'normal' to image paths (already resolved); ``filters`` maps them to the
+    bitmap lookup, 'bilinear' (the default) or 'nearest' (:mod:`render.texfilter`)."""
+    filters = dict(filters or {})
     if mode not in SKIN_MODES:
         raise AvstimError(f"skin mode {mode!r} is not known; valid: {', '.join(SKIN_MODES)}")
     textures = {k: v for k, v in (textures or {}).items() if v}
@@ -99,7 +101,8 @@ def skin(*, mode: str = "surface", textures: dict | None = None, has_uv: bool = 
     if mode == "subsurface":
         return {"type": "dielectric", "int_ior": JENSEN_SKIN1["eta"], "ext_ior": 1.0}
     if "albedo" in textures:
-        base = _texture(textures["albedo"], raw=False, what="albedo", where=where)
+        base = _texture(textures["albedo"], raw=False, what="albedo", where=where,
+                        filter_type=filters.get("albedo", "bilinear"))
     elif spectral:
         base = skin_reflectance_spectrum()
     else:
@@ -111,12 +114,14 @@ def skin(*, mode: str = "surface", textures: dict | None = None, has_uv: bool = 
         # constant): a blend of the diffuse skin and the skin at specular 1 (F0 0.08) weighted by
         # the map, so a texel's specular reflection is that of principled 'specular' = its value
         bsdf = {"type": "blendbsdf",
-                "weight": _texture(textures["specular"], raw=True, what="specular", where=where),
+                "weight": _texture(textures["specular"], raw=True, what="specular", where=where,
+                                   filter_type=filters.get("specular", "bilinear")),
                 "bsdf_0": {"type": "diffuse", "reflectance": copy.deepcopy(base)},
                 "bsdf_1": dict(bsdf, specular=1.0)}
     if "normal" in textures:
-        bsdf = {"type": "normalmap", "normalmap": _texture(textures["normal"], raw=True, what="normal",
-                                                           where=where), "bsdf": bsdf}
+        bsdf = {"type": "normalmap", "normalmap": _texture(textures["normal"], raw=True, what="normal", where=where,
+                                                           filter_type=filters.get("normal", "bilinear")),
+                "bsdf": bsdf}
     return bsdf
 
 

@@ -42,9 +42,10 @@ _BASE = {
     # error: multijitter 0.18-0.19x, stratified 0.28x.  multijitter also takes any spp
     # (stratified/ldsampler round to squares / powers of 2).  16 spp multijitter has lower
     # error than 64 spp independent, hence spp 16 (raw).  Denoised, 12 since 2026-12-23 (with
-    # max_depth 4, OIDN 'fast' and 1-spp guides: the demo about 1.5x the time of the demo before
-    # the hero face, median of 10 rounds 1.48x, benchmarks/demo_time.py and README; quality from
-    # benchmarks/temporal_noise.py, docs/denoising.md: FLIP vs 1024 spp 0.0310 against 0.0262 for
+    # max_depth 4, OIDN 'fast' and 2-spp guides (1 before the last change of 2026-12-23), nearest-texel skin maps where
+    # minified (texture_filter below): the demo 1.37-1.44x the time of the demo before the hero
+    # face, benchmarks/demo_time.py and README; quality from
+    # benchmarks/temporal_noise.py, docs/denoising.md: FLIP vs 1024 spp 0.0307 against 0.0262 for
     # 16 spp / depth 5 / 'high' / 4-spp guides and 0.0361 for raw 16-spp frames).  Against Blender
     # Cycles 3.4.1 (Debian, CPU,
     # same mesh/camera/lights, 2026-12-16, same benchmark, error relative to each renderer's
@@ -81,6 +82,10 @@ _BASE = {
     # default, its seed is not animated); 'frame': a new seed per frame (the stimulus rule
     # render.frames.frame_seed), independent noise in every frame
     "sample_seed": "fixed",
+    # skin-map lookups (render.texfilter): 'auto' takes the nearest texel where the frame minifies
+    # a map MINIFIED_TEXELS x or more (the pixel's samples already average over its texels;
+    # 0.91x the path-tracing time at the demo's size), bilinear elsewhere; or 'bilinear' / 'nearest'
+    "texture_filter": "auto",
 }
 SAMPLE_SEEDS = ("fixed", "frame")
 FIXED_SEED = 0
@@ -138,9 +143,24 @@ def validate(spec: dict) -> None:
     if denoise_quality(spec) not in DENOISE_QUALITIES:
         raise AvstimError(f"scene field 'denoise_quality' is {spec['denoise_quality']!r}; use one of "
                           f"{', '.join(DENOISE_QUALITIES)} (OIDN's network: 'high' the largest, 'fast' the smallest)")
+    texture_filter(spec)
     if sample_seed_mode(spec) not in SAMPLE_SEEDS:
         raise AvstimError(f"scene field 'sample_seed' is {spec['sample_seed']!r}; use 'fixed' (the same sample "
                           "seed every frame: no flicker) or 'frame' (a new seed per frame)")
+
+
+TEXTURE_FILTERS = ("auto", "bilinear", "nearest")
+MINIFIED_TEXELS = 2.0  # texels per pixel (along a side) from which 'auto' takes the nearest texel
+
+
+def texture_filter(spec: dict) -> str:
+    """The spec's ``texture_filter`` (checked); a spec without the field was rendered 'bilinear'."""
+    value = spec.get("texture_filter", "bilinear")
+    if value not in TEXTURE_FILTERS:
+        raise AvstimError(f"scene field 'texture_filter' is {value!r}; use one of {', '.join(TEXTURE_FILTERS)} "
+                          f"('auto': the nearest texel where the frame minifies a skin map {MINIFIED_TEXELS:g}x "
+                          "or more, else bilinear)")
+    return value
 
 
 DENOISE_METHODS = ("oidn", "off")  # render.denoise implements them
@@ -186,6 +206,35 @@ def camera_origin(spec: dict) -> np.ndarray:
     cam = spec["camera"]
     t = np.asarray(cam["target"], float)
     return np.array([t[0], t[1] + cam.get("height_mm", 0.0), t[2] + cam["distance_mm"]])
+
+
+def camera_basis(spec: dict):
+    """(origin, forward, left, up, tan(fov_x / 2)) of the perspective camera of a scene spec
+    (Mitsuba's ``look_at`` with up +y: image x runs along -left, image y along -up)."""
+    cam = spec["camera"]
+    o = camera_origin(spec)
+    fwd = np.asarray(cam["target"], float) - o
+    fwd /= np.linalg.norm(fwd)
+    left = np.cross([0.0, 1.0, 0.0], fwd)
+    left /= np.linalg.norm(left)
+    up = np.cross(fwd, left)
+    return o, fwd, left, up, float(np.tan(np.radians(fov_deg(spec)) / 2.0))
+
+
+def camera_projector(spec: dict):
+    """A function (P, 3) world mm -> (P, 2) pixel coordinates (x right, y down, pixel centres at
+    +0.5) and depth (P,), for the perspective camera of a scene spec."""
+    o, fwd, left, up, tan = camera_basis(spec)
+    W, H = int(spec["width"]), int(spec["height"])
+
+    def project(P):
+        d = np.asarray(P, float) - o
+        z = d @ fwd
+        x = (d @ left) / (z * tan)
+        y = (d @ up) / (z * tan)
+        return np.stack([W / 2.0 * (1.0 - x), H / 2.0 - y * W / 2.0], axis=-1), z
+
+    return project
 
 
 def _rect_frame(light: dict):
