@@ -230,16 +230,30 @@ class FaceModel:
             self._lip_tris = (up, low, (cx, 0.5 * (x[1] + x[4]), 0.5 * (x[2] + x[5])))
         return self._lip_tris
 
-    def lip_gaps(self, v: np.ndarray) -> np.ndarray:
+    def lip_gaps(self, v: np.ndarray, *, cut=None) -> np.ndarray:
         """(3,) signed vertical lip gaps (mm) of vertices (N, 3) in the sections x = const through
         the midline, left and right inner-lip pairs, at equal depth (:func:`scans.lips.midline_gap`
-        with ``visible=False``: negative = interpenetration, +inf = the lips share no depth)."""
+        with ``visible=False``: negative = interpenetration, +inf = the lips share no depth).
+        ``cut``: :meth:`_section_tris` of vertices with the same x (the same gaps, less work)."""
         from scans.lips import LIP_PAIRS, midline_gap
 
-        up, low, xs = self._lip_sections()
+        _, _, xs = self._lip_sections()
         lv = self.lip_vertex
+        cut = self._section_tris(v) if cut is None else cut
         return np.array([midline_gap(v, up, low, x, lv[[u, lo]], pair=(0, 1), visible=False)
-                         for x, (u, lo) in zip(xs, LIP_PAIRS)])
+                         for x, (u, lo), (up, low) in zip(xs, LIP_PAIRS, cut)])
+
+    def _section_tris(self, v: np.ndarray) -> list:
+        """Per section plane of :meth:`_lip_sections`: (upper, lower) lip triangles that the plane
+        x = const can cut at vertices v (N, 3) (:func:`scans.lips._section`'s own test, rows in
+        order): they depend on x alone, which :meth:`_close_gaps` does not move."""
+        up, low, xs = self._lip_sections()
+
+        def crossing(tris, x0):
+            x = v[tris, 0] - x0
+            return tris[(x.min(1) <= 0) & (x.max(1) >= 0)]
+
+        return [(crossing(up, x0), crossing(low, x0)) for x0 in xs]
 
     def _close_gaps(self, v: np.ndarray, target, *, only_below: bool, iters: int = 4):
         """Move the three upper/lower inner-lip pairs vertically (half each, spread by
@@ -250,8 +264,9 @@ class FaceModel:
         G = self.lip_gain()
         shift = np.zeros(8)
         target = np.broadcast_to(np.asarray(target, float), (3,))
+        cut = self._section_tris(v)  # vertical moves below keep every vertex's x
         for _ in range(iters):
-            g = self.lip_gaps(v)
+            g = self.lip_gaps(v, cut=cut)
             need = np.where(np.isfinite(g), target - g, 0.0)
             if only_below:
                 need = np.where(need > 1e-3, need, 0.0)
