@@ -38,16 +38,24 @@ def _nonneg_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"{text!r}: expected a non-negative integer, e.g. 0")
     return v
 def _denoise_kw(args) -> dict:
-    """``--denoise`` for render_stimulus (scene field 'denoise'); nothing when left at the preset's."""
-    return {} if args.denoise is None else {"denoise": args.denoise}
+    """``--denoise`` / ``--texture-filter`` for render_stimulus (scene fields 'denoise',
+    'texture_filter'); nothing for one left at the preset's."""
+    kw = {} if args.denoise is None else {"denoise": args.denoise}
+    if getattr(args, "texture_filter", None) is not None:
+        kw["texture_filter"] = args.texture_filter
+    return kw
 
 
 def _add_denoise(p) -> None:
-    from scenes.presets import DENOISE_METHODS
+    from scenes.presets import DENOISE_METHODS, MINIFIED_TEXELS, TEXTURE_FILTERS
 
     p.add_argument("--denoise", choices=DENOISE_METHODS,
                    help="denoiser: oidn (Intel Open Image Denoise, albedo + normal guides) | off (raw path-traced "
                         "frames); default: the scene preset's, oidn")
+    p.add_argument("--texture-filter", choices=TEXTURE_FILTERS,
+                   help=f"skin-map lookups: auto (the nearest texel where the frame minifies a map "
+                        f"{MINIFIED_TEXELS:g}x or more, else bilinear) | bilinear | nearest; default: the scene "
+                        "preset's, auto")
 
 
 # ---------------------------------------------------------------------------- demo
@@ -69,7 +77,8 @@ def cmd_demo(args) -> int:
 
 # ---------------------------------------------------------------------------- render
 _STIMULUS_ONLY = ("audio", "track", "face", "size", "stem", "out", "no_exr", "preset", "display", "bits", "skin",
-                  "fps", "scene", "eyes", "eye_seed", "head_seed", "denoise", "exr_compression", "exr_float32")
+                  "fps", "scene", "eyes", "eye_seed", "head_seed", "denoise", "texture_filter", "exr_compression",
+                  "exr_float32")
 _CALIBRATION_ONLY = ("json", "variant", "image", "illuminant")
 
 

@@ -176,7 +176,7 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
                     display="srgb", bits: int = 8, exr: bool = True, progress: bool = True,
                     materials_opts: dict | None = None, extra_meta: dict | None = None, eyes: str = "speech",
                     eye_seed: int = 0, head_seed: int = 0, denoise: str | None = None, exr_compression: str = "zip",
-                    exr_half: bool = DEFAULT_HALF) -> dict:
+                    exr_half: bool = DEFAULT_HALF, texture_filter: str | None = None) -> dict:
     """Render one stimulus; returns the sidecar dict (also written as ``<stem>.json``, see
     :mod:`render.sidecar`).
 
@@ -187,9 +187,10 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
     with ``speech``, else it is modelled from the audio and the head motion with ``eye_seed``, the
     scene's camera as the gaze target; head_seed : the seed of the head motion estimated from the
     audio (no ``track``; :func:`estimation.pipeline.estimate_track`); denoise : ``oidn`` | ``off``
-    (:mod:`render.denoise`; None: the scene preset's); exr_compression, exr_half : how the EXR frames are stored
-    (:func:`render.exr.write_exr`: lossless compression; half floats, lossy, and then the video is
-    made from the half-rounded frames too).
+    (:mod:`render.denoise`; None: the scene preset's); texture_filter : ``auto`` | ``bilinear`` |
+    ``nearest`` (:mod:`render.texfilter`; None: the scene preset's); exr_compression, exr_half : how
+    the EXR frames are stored (:func:`render.exr.write_exr`: lossless compression; half floats, lossy,
+    and then the video is made from the half-rounded frames too).
 
     Every option is checked before the audio is read (:func:`_check_options`, :func:`_check_settings`).
     """
@@ -201,7 +202,8 @@ def render_stimulus(audio_path, out_dir, *, stem: str = "stimulus", track=None, 
     vdepth = _check_options(out_dir, stem=stem, preset=preset, spp=spp, width=width, height=height, fps=fps,
                             bits=bits)
     profile = display_profile(display)
-    spec = presets.get(scene, width=width, height=height, spp=spp, fps=float(fps), denoise=denoise)
+    spec = presets.get(scene, width=width, height=height, spp=spp, fps=float(fps), denoise=denoise,
+                       texture_filter=texture_filter)
     _check_settings(spec, track=track, materials_opts=materials_opts, eyes=eyes, exr_compression=exr_compression,
                     exr_half=exr_half)
     if face is None or (isinstance(face, str) and is_face_name(face)):

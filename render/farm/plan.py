@@ -214,7 +214,7 @@ def build(job: Job, *, face=None) -> Plan:
     from scenes import presets
 
     spec = presets.get(job.scene, width=job.width, height=job.height, spp=job.spp, fps=job.fps,
-                       denoise=job.denoise)
+                       denoise=job.denoise, texture_filter=job.texture_filter)
     spec = rendered_spp(spec)
     if job.face is None:
         from scans.default_face import default_face_path, load_default_face

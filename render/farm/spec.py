@@ -106,6 +106,8 @@ _JOB_KEYS = {
     "height": _setting(_is_even, "an even positive integer", "height = 48"),
     "spp": _setting(lambda v: _is_int(v) and v >= 1, "a positive integer", "spp = 4"),
     "denoise": _setting(lambda v: isinstance(v, str), '"oidn" or "off"', 'denoise = "off"'),
+    "texture_filter": _setting(lambda v: isinstance(v, str), '"auto", "bilinear" or "nearest"',
+                               'texture_filter = "bilinear"'),
     "display": _setting(_is_path, "a display profile string", 'display = "srgb"'),
     "video_preset": _setting(lambda v: isinstance(v, str), "a video preset name", 'video_preset = "playback"'),
     "face": _Key(_is_path, '"default", a shipped face ("lee-perry-smith", "makehuman") or a face model .npz path',
@@ -221,6 +223,7 @@ class Job:
     height: int | None = None
     spp: int | None = None
     denoise: str | None = None  # scene field 'denoise' (None: the preset's)
+    texture_filter: str | None = None  # scene field 'texture_filter' (None: the preset's)
     display: str = "srgb"  # as written in the job file (sidecars, inputs hash)
     display_spec: str = "srgb"  # what render.output.display_profile parses (file paths resolved)
     display_files: tuple = ()  # files the display profile reads (their content is hashed)
@@ -842,6 +845,10 @@ def _check_names(ck, job: Job) -> None:
     if job.denoise is not None and job.denoise not in presets.DENOISE_METHODS:
         ck.fail(("job", "denoise"), f"unknown denoiser '{job.denoise}'",
                 f"use one of {', '.join(presets.DENOISE_METHODS)}")
+    if job.texture_filter is not None and job.texture_filter not in presets.TEXTURE_FILTERS:
+        ck.fail(("job", "texture_filter"), f"unknown texture filter '{job.texture_filter}'",
+                f"use one of {', '.join(presets.TEXTURE_FILTERS)} ('auto': the nearest texel where the frame "
+                "minifies a skin map, else bilinear)")
     from render.exr import EXR_COMPRESSION
 
     if job.exr_compression not in EXR_COMPRESSION:

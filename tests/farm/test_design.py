@@ -211,6 +211,10 @@ def test_farm_takes_any_spp_as_render_does(tmp_path, arctic, farm, face, caplog)
         plan5 = planmod.build(load_job(one))
     farm_msgs = [r.getMessage() for r in caplog.records if r.name == "render.farm.plan"]
     assert plan5.spec["spp"] == 6 and plan5.denoise["spp"] == 6
+    assert plan5.spec["texture_filter"] == "auto"  # the preset's; a job's texture_filter replaces it:
+    lookups = farm.make_job(tmp_path / "t", arctic, text=TWO.replace("spp = 1", 'spp = 1\ntexture_filter = "bilinear"')
+                            .replace("audio_from = AUDIO\nsnr_db = [inf, 0]\n", ""))
+    assert planmod.build(load_job(lookups)).spec["texture_filter"] == "bilinear"
     caplog.clear()
     with caplog.at_level(logging.WARNING):
         renderer = FaceRenderer(face, presets.get("perception", width=32, height=24, spp=5))

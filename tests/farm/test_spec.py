@@ -65,6 +65,8 @@ BAD = [
     ("odd width", ("width = 32", "width = 33"), "width = 33", r"even positive integer"),
     ("unknown denoiser", ("spp = 1", 'spp = 1\ndenoise = "nlm"'), 'denoise = "nlm"',
      r"\[job\] denoise.*unknown denoiser 'nlm'.*use one of oidn, off"),
+    ("unknown texture filter", ("spp = 1", 'spp = 1\ntexture_filter = "trilinear"'), 'texture_filter = "trilinear"',
+     r"\[job\] texture_filter.*unknown texture filter 'trilinear'.*use one of auto, bilinear, nearest"),
     ("unknown EXR compression", ("spp = 1", 'spp = 1\nexr_compression = "dwaa"'), 'exr_compression = "dwaa"',
      r"\[job\] exr_compression: unknown EXR compression 'dwaa'; use one of none, zip, zips, piz, rle"),
     ("exr not a bool", ("spp = 1", 'spp = 1\nexr = "no"'), 'exr = "no"',
@@ -145,6 +147,7 @@ def test_good_job_expands_the_product(tmp_path, arctic, farm):
 
 # a value other than the Job's default for every plain [job] setting (spec._JOB_KEYS marked setting)
 SETTINGS = {"fps": 30, "scene": "studio", "width": 64, "height": 48, "spp": 4, "denoise": "off",
+            "texture_filter": "nearest",
             "display": "bt1886:L_W=120,L_B=0.1", "video_preset": "archive", "chunk_frames": 3, "seed": 7,
             "speech_level_dbfs": -20, "audio_align": "start", "face_method": "paper-nn", "head_method": "context-mlp",
             "resources": {"GPU": 1}, "microsaccades": False, "exr": False, "exr_compression": "piz",

@@ -166,6 +166,7 @@ def test_demo_bad_audio(tmp_path, capsys):
      r"--no-exr, --preset, --skin do\(es\) not apply"),
     (["render", "--audio", "a.wav", "--out", "o", "--illuminant", "A"], r"--illuminant apply only to"),
     (["render", "calibration", "--denoise", "off"], r"--denoise do\(es\) not apply"),
+    (["render", "calibration", "--texture-filter", "nearest"], r"--texture-filter do\(es\) not apply"),
 ])
 def test_options_of_the_other_render_target_are_refused(capsys, argv, match):
     import re
@@ -174,11 +175,12 @@ def test_options_of_the_other_render_target_are_refused(capsys, argv, match):
     assert rc == 2 and len(err) == 1 and re.search(match, err[0]), err
 
 
-def test_unknown_denoiser_is_refused(capsys):
+@pytest.mark.parametrize("flag,value", [("--denoise", "nlm"), ("--texture-filter", "trilinear")])
+def test_unknown_denoiser_or_texture_filter_is_refused(capsys, flag, value):
     with pytest.raises(SystemExit) as e:
-        main(["render", "--audio", "a.wav", "--out", "o", "--denoise", "nlm"])
+        main(["render", "--audio", "a.wav", "--out", "o", flag, value])
     assert e.value.code == 2
-    assert "--denoise: invalid choice: 'nlm' (choose from" in capsys.readouterr().err
+    assert f"{flag}: invalid choice: '{value}' (choose from" in capsys.readouterr().err
 
 
 def test_calibration_outputs_are_checked_before_rendering(tmp_path, capsys):

@@ -138,9 +138,13 @@ def test_high_frame_rates_and_rounded_spp_are_recorded(tmp_path, speech_wav, fac
     out = tmp_path / "o"
     with caplog.at_level("WARNING"):
         assert main(["render", "--audio", str(tmp_path / "s.wav"), "--track", str(fast), "--fps", "60",
-                     "--size", "32x24", "--spp", "5", "--bits", "10", "--out", str(out), "--quiet"]) == 0
+                     "--size", "32x24", "--spp", "5", "--bits", "10", "--texture-filter", "bilinear",
+                     "--out", str(out), "--quiet"]) == 0
     side = json.loads((out / "s.json").read_text())
     assert side["frame_count"] == 12 and side["fps"] == 60
+    # --texture-filter reaches the scene spec and what the renderer chose (render.texfilter)
+    assert side["inputs"]["scene"]["texture_filter"] == "bilinear"
+    assert side["inputs"]["materials"]["texture_filter"]["mode"] == "bilinear"
     assert side["spp"] == 6 and side["inputs"]["scene"]["spp"] == 6  # multijitter renders a 2 x 3 grid
     assert side["bits"] == 10 and side["video_bits"] == 8
     sec = side["seconds"]  # the guide pass and the denoiser's share of the render phase
