@@ -42,6 +42,9 @@ def test_textured_face_in_a_job(tmp_path, arctic, face, farm, monkeypatch):
     monkeypatch.chdir(tmp_path)
     r, _ = _renderer(str(p1.face_path), p1.face_sha256, p1.spec, 1)
     assert r.material_summary["textures"]["albedo"] == str(face_path.parent / "albedo.png")
+    # the plan records the skin-map lookups the worker chose (an 8 x 8 map is magnified: bilinear)
+    assert p1.materials["texture_filter"] == r.material_summary["texture_filter"]
+    assert p1.materials["texture_filter"]["maps"] == {"albedo": "bilinear"}
     # a new texture is a new face: frames rendered with the old one are not reused
     _textured_face(face, tmp_path / "j" / "faces", rgb=(90, 60, 50))
     assert farm_plan.build(job).face_sha256 != p1.face_sha256
