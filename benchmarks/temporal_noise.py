@@ -321,9 +321,13 @@ def texture_check(face, w, h, ref_spp, folder: Path, white, crops_dir=None):
 
     pf = pore_face(face, folder)
     out, imgs = {}, {}
-    for name, kw in (("reference", dict(spp=ref_spp, denoise="off", sampler="stratified")),
-                     ("raw16", dict(spp=16, denoise="off", sample_seed="frame")), ("new default", {})):
+    # the reference and raw16 (the old default) look the maps up bilinearly, as they were rendered
+    for name, kw in (("reference", dict(spp=ref_spp, denoise="off", sampler="stratified", texture_filter="bilinear")),
+                     ("raw16", dict(spp=16, denoise="off", sample_seed="frame", texture_filter="bilinear")),
+                     ("new default", {})):
         r = FaceRenderer(pf, presets.get("perception", width=w, height=h, **kw))
+        if name == "new default":
+            out["new default texture_filter"] = r.material_summary["texture_filter"]
         r.set_vertices(r.posed_vertices(np.zeros(face.n_modes), np.zeros(6)))
         imgs[name] = r.render_current(seed=frame_seed("pores", 0) if name != "reference" else 12345)
     for name in ("raw16", "new default"):
@@ -401,7 +405,7 @@ def main(argv=None) -> int:
             pores = texture_check(face, w, h, a.ref_spp, Path(tmp), white, a.crops)
         print("pore face (synthetic albedo + normal-map detail), FLIP against the reference: " + ", ".join(
             f"{k} {v['flip']:.4f} (close-ups " + " ".join(f"{c} {x:.4f}" for c, x in v["flip_crops"].items()) + ")"
-            for k, v in pores.items() if k != "sheet")
+            for k, v in pores.items() if k in ("raw16", "new default"))
               + (f"; contact sheet {pores['sheet']}" if "sheet" in pores else ""))
     if a.json:
         Path(a.json).write_text(json.dumps({"variant": info.variant, "threads": info.threads, "size": [w, h],

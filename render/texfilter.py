@@ -28,7 +28,7 @@ from render.errors import AvstimError
 
 from scenes.presets import MINIFIED_TEXELS, TEXTURE_FILTERS, camera_basis, camera_projector, texture_filter  # noqa: F401
 
-QUANTILE = 0.1  # of the visible skin's projected area
+QUANTILE = 0.1  # of the pixels that see the skin (the summary calls it p10)
 
 
 def texels_per_pixel(vertices: np.ndarray, tris: np.ndarray, corner_uv: np.ndarray, size: tuple[int, int],
