@@ -58,7 +58,7 @@ EYE_MODES = {"speech": {"blinks": "speech", "gaze": "camera", "microsaccades": T
              "open": {"blinks": "none", "gaze": "camera", "microsaccades": False}}
 LID_GAIN_PER_DEG = 1.0 / 45.0
 BLINK_EYE_DOWN_DEG = 2.0
-MODEL_NAME = "estimation.eyes/1"
+MODEL_NAME = "estimation.eyes/2"  # /1 until 2026-12-23: the fixational movements depended on the frame rate
 
 __all__ = [
     "BLINK_METHODS",

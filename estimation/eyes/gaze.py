@@ -27,7 +27,9 @@
   Zuber, Stark & Cook 1965, Science 150:1459-1460), a smoothstep in position.  Drift: a
   random walk with diffusion ``drift_deg2_per_s`` (0.01 deg^2/s per axis).
 
-Deterministic: drawn from ``numpy.random.default_rng([seed, 2])``.
+Deterministic: drawn from ``numpy.random.default_rng([seed, 2, k])``, one stream per kind of draw
+(k = 0 drift, 1 onsets, 2 amplitudes and directions, 3 the start), so that the eye movements up
+to a time do not depend on the frame rate or the duration.
 """
 
 from __future__ import annotations
@@ -140,16 +142,22 @@ class TargetFixation:
         return ang, in_sacc
 
     def _fixational(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        rng = np.random.default_rng([int(self.seed), 2])
+        # one random stream per kind of draw (drift steps, onsets, the saccades' amplitudes and
+        # directions, the start), each drawn in time order: the path up to any time is the same
+        # whatever the last frame's time, so every frame rate samples the same eye movements
+        # (one stream for all of them made the saccades depend on the grid's length: up to 0.8 deg
+        # between 25 and 50 fps renders of one seed, until 2026-12-23)
+        drift, ons, shape, start = (np.random.default_rng([int(self.seed), 2, k]) for k in range(4))
         t_end = float(times.max()) + _DT
         grid = np.arange(0.0, t_end + _DT, _DT)
-        steps = rng.standard_normal((len(grid), 2)) * np.sqrt(2.0 * self.drift_deg2_per_s * _DT)
+        steps = drift.standard_normal((len(grid), 2)) * np.sqrt(2.0 * self.drift_deg2_per_s * _DT)
         onsets = []
-        t = rng.uniform() * rng.gamma(4.0, 1.0 / (4.0 * self.saccade_rate_hz))
+        t = ons.uniform() * ons.gamma(4.0, 1.0 / (4.0 * self.saccade_rate_hz))
         while t < t_end:
             onsets.append(t)
-            t += rng.gamma(4.0, 1.0 / (4.0 * self.saccade_rate_hz))
-        o = rng.normal(0.0, 0.1, 2)
+            t += ons.gamma(4.0, 1.0 / (4.0 * self.saccade_rate_hz))
+        rng = shape
+        o = start.normal(0.0, 0.1, 2)
         off = np.zeros((len(grid), 2))
         flag = np.zeros(len(grid), dtype=bool)
         k_next, i = 0, 0

@@ -197,6 +197,20 @@ def test_same_seed_same_state_other_seed_other_blinks():
     assert d.meta["blink_events"] == a.meta["blink_events"]
 
 
+def test_the_frame_rate_samples_the_same_eye_movements():
+    """One seed at 25 and 50 fps: at the frames both have (every other 50-fps frame) blinks, lids
+    and gaze, microsaccades included, are the same (the saccades depended on the length of the
+    fixational process's time grid, up to 0.8 deg, until 2026-12-23)."""
+    audio, _ = synthetic_speech(1, duration_s=12.0)
+    D = len(audio) / SR
+    s25 = eye_state(audio, SR, np.zeros((int(round(25 * D)), 6)), fps=25.0, seed=4)
+    s50 = eye_state(audio, SR, np.zeros((int(round(50 * D)), 6)), fps=50.0, seed=4)
+    assert len(s25.meta["blink_events"]) >= 2  # something to compare
+    n = min(len(s25.state), len(s50.state[::2]))
+    np.testing.assert_allclose(s25.state[:n], s50.state[::2][:n], atol=1e-9)
+    assert np.ptp(s25.state[:n, 2]) > 0.1  # the gaze does move (microsaccades, drift)
+
+
 def test_averted_gaze_and_sign_convention():
     audio, _ = synthetic_speech(3, duration_s=5.0)
     T = int(round(25 * len(audio) / SR))
