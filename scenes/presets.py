@@ -42,9 +42,9 @@ _BASE = {
     # error: multijitter 0.18-0.19x, stratified 0.28x.  multijitter also takes any spp
     # (stratified/ldsampler round to squares / powers of 2).  16 spp multijitter has lower
     # error than 64 spp independent, hence spp 16 (raw).  Denoised, 12 since 2026-12-23 (with
-    # max_depth 4, OIDN 'fast' and 2-spp guides (1 before the last change of 2026-12-23), nearest-texel skin maps where
-    # minified (texture_filter below): the demo 1.37-1.44x the time of the demo before the hero
-    # face, benchmarks/demo_time.py and README; quality from
+    # max_depth 4, OIDN 'fast' and 2-spp guides (1 before the last change of 2026-12-23),
+    # nearest-texel skin maps where minified (texture_filter below): the demo 1.33-1.48x the time
+    # of the demo before the hero face over 17 rounds, benchmarks/demo_time.py and README; quality from
     # benchmarks/temporal_noise.py, docs/denoising.md: FLIP vs 1024 spp 0.0307 against 0.0262 for
     # 16 spp / depth 5 / 'high' / 4-spp guides and 0.0361 for raw 16-spp frames).  Against Blender
     # Cycles 3.4.1 (Debian, CPU,
