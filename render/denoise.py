@@ -7,7 +7,10 @@ Methods (:data:`scenes.presets.DENOISE_METHODS`, chosen by the scene spec's ``de
     HDR input, ``quality`` from the scene's ``denoise_quality`` (default ``fast``), guided by the
     first-hit albedo and shading normal
     (a separate pass of Mitsuba's ``aov`` integrator at :data:`GUIDE_SPP` spp, box-filtered
-    like the colour; OIDN prefilters the guides itself, ``cleanAux = false``).
+    like the colour), given to OIDN as they are with ``cleanAux = false`` (its weights for noisy
+    auxiliary images; OIDN does not filter them itself: prefiltering them, its advice for final
+    frames, takes two more RT filter runs, measured at 320x240 on 2 threads 96 ms each against
+    50 ms for the main filter).
     Through the ``pyoidn`` binding (PyPI; it ships OIDN's
     CPU library).  A. T. Afra, *Intel Open Image Denoise*, 2019-, https://www.openimagedenoise.org
     (the guided U-Net follows Chaitanya et al. 2017, "Interactive reconstruction of Monte
@@ -137,7 +140,7 @@ class OIDNDenoiser:
 
         return {"denoiser": "oidn", "library": "Intel Open Image Denoise", "version": self.version,
                 "binding": f"pyoidn {md.version('pyoidn')}", "filter": "RT", "hdr": True,
-                "quality": self.quality, "guides": list(guides), "guides_prefiltered": True,
+                "quality": self.quality, "guides": list(guides), "guides_prefiltered": False, "clean_aux": False,
                 "threads": self.threads or "all cores"}
 
     def close(self) -> None:
