@@ -37,16 +37,14 @@ def _nonneg_int(text: str) -> int:
     if v < 0:
         raise argparse.ArgumentTypeError(f"{text!r}: expected a non-negative integer, e.g. 0")
     return v
-def _denoise_kw(args) -> dict:
+def _scene_kw(args) -> dict:
     """``--denoise`` / ``--texture-filter`` for render_stimulus (scene fields 'denoise',
     'texture_filter'); nothing for one left at the preset's."""
-    kw = {} if args.denoise is None else {"denoise": args.denoise}
-    if getattr(args, "texture_filter", None) is not None:
-        kw["texture_filter"] = args.texture_filter
-    return kw
+    kw = {"denoise": args.denoise, "texture_filter": args.texture_filter}
+    return {k: v for k, v in kw.items() if v is not None}
 
 
-def _add_denoise(p) -> None:
+def _add_scene_options(p) -> None:
     from scenes.presets import DENOISE_METHODS, MINIFIED_TEXELS, TEXTURE_FILTERS
 
     p.add_argument("--denoise", choices=DENOISE_METHODS,
@@ -68,7 +66,7 @@ def cmd_demo(args) -> int:
     out = Path(args.out)
     sidecar = render_stimulus(audio, out, stem="demo", face=args.face, scene=args.scene, width=w, height=h,
                               spp=args.spp, fps=args.fps, preset="playback", exr=True, progress=not args.quiet,
-                              **_denoise_kw(args))
+                              **_scene_kw(args))
     _report_verify(out / "demo.mp4", sidecar, out)
     print(f"wrote {out / 'demo.mp4'} ({sidecar['frame_count']} frames, {sidecar['variant']}, "
           f"{sidecar['seconds']['total']:.1f} s) and {out / 'demo.json'}")
@@ -117,7 +115,7 @@ def cmd_render(args) -> int:
                               exr=not args.no_exr, progress=not args.quiet, eyes=args.eyes, eye_seed=args.eye_seed,
                               head_seed=args.head_seed,
                               exr_compression=args.exr_compression, exr_half=not args.exr_float32,
-                              **_denoise_kw(args))
+                              **_scene_kw(args))
     video = out / f"{stem}.{PRESETS[args.preset].container}"
     _report_verify(video, sidecar, out)
     print(f"wrote {video} ({sidecar['frame_count']} frames, {args.preset}, display {sidecar['display']['profile']}, "
@@ -319,7 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--scene", default="perception", help="scene preset: perception | studio (default perception)")
     d.add_argument("--face", help="a shipped face (lee-perry-smith (default), makehuman) or a face model .npz")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
-    _add_denoise(d)
+    _add_scene_options(d)
     d.set_defaults(func=cmd_demo)
 
     r = sub.add_parser("render", help="render a stimulus from audio (+ optional track and face), or the "
@@ -361,7 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--illuminant", default="D65", help="calibration: D65 | D50 | A | E")
     r.add_argument("--image", help="calibration: also write the rendered chart as an sRGB PNG")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
-    _add_denoise(r)
+    _add_scene_options(r)
     r.set_defaults(func=cmd_render, parser=r)
 
     v = sub.add_parser("verify", help="check a stimulus's streams, frame count, sync and colour tags")

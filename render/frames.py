@@ -88,11 +88,12 @@ def face_files(face: FaceModel, face_path) -> list:
 
 
 def face_materials(face: FaceModel, *, materials: dict | None = None, base_dir=None,
-                   filters: dict | None = None) -> tuple[dict, dict]:
+                   spec: dict | None = None) -> tuple[dict, dict]:
     """(material dict per part for ``mi.load_dict``, summary for the sidecar) of a face model
     with the per-job options ``materials`` ({"skin": "surface" | "subsurface", "iris": name | rgb});
-    a missing texture or a bad iris colour fails here, before anything is loaded; ``filters``:
-    the skin maps' lookups ({kind: 'bilinear' | 'nearest'}, :func:`render.texfilter.choose`)."""
+    a missing texture or a bad iris colour fails here, before anything is loaded.  With the scene
+    ``spec``, the skin maps' lookups follow its ``texture_filter`` (:func:`render.texfilter.choose`,
+    measured on the face at rest; summary key ``texture_filter``)."""
     opts = dict(materials or {})
     skin_mode = opts.pop("skin", "surface")
     iris = opts.pop("iris", None)
@@ -102,31 +103,32 @@ def face_materials(face: FaceModel, *, materials: dict | None = None, base_dir=N
         eyes.iris_rgb(iris)  # a bad colour fails before anything is loaded
     uv, textures = face_textures(face, base_dir)
     has_uv = uv is not None or getattr(face, "face_uv", None) is not None
-    part_bsdfs = {part: mats.for_part(part, mode=skin_mode, textures=textures, has_uv=has_uv, filters=filters)
+    part_bsdfs = {part: mats.for_part(part, mode=skin_mode, textures=textures, has_uv=has_uv)
                   if part == "skin" else mats.for_part(part) for part in face.part_names}
     summary = {"skin": skin_mode, "skin_source": "textures" if textures.get("albedo") else
                f"measured reflectance {mats.SKIN_SPECTRUM[1]!r} ({mats.SKIN_SPECTRUM[0]})", "textures": textures,
                "parts": {p: d["type"] for p, d in part_bsdfs.items()}}
+    if spec is not None:  # after the checks above: the textures exist
+        filters, summary["texture_filter"] = _skin_texture_filters(face, spec, uv, textures, skin_mode)
+        if any(f != "bilinear" for f in filters.values()):
+            part_bsdfs["skin"] = mats.for_part("skin", mode=skin_mode, textures=textures, has_uv=has_uv,
+                                               filters=filters)
     return part_bsdfs, summary
 
 
-def skin_texture_filters(face: FaceModel, spec: dict, base_dir=None, skin_mode: str = "surface") -> tuple[dict, dict]:
-    """The skin maps' lookups under the spec's ``texture_filter`` (:func:`render.texfilter.choose`,
-    measured on the face at rest): ({kind: 'bilinear' | 'nearest'}, summary for the sidecar)."""
+def _skin_texture_filters(face: FaceModel, spec: dict, uv, textures: dict, skin_mode: str) -> tuple[dict, dict]:
+    """({kind: 'bilinear' | 'nearest'}, summary) of the skin maps ``textures`` (kind -> resolved
+    path) of ``face`` under the spec's ``texture_filter`` (:func:`render.texfilter.choose`)."""
     from render import texfilter
 
-    mode = presets.texture_filter(spec)
-    uv, tex = face_textures(face, base_dir)
-    tex = {k: v for k, v in tex.items() if v}
+    tex = {k: v for k, v in textures.items() if v}
     parts = list(face.part_names)
-    if not tex or skin_mode != "surface" or "skin" not in parts:
-        return {}, {"mode": mode, "maps": {}}
+    corner = getattr(face, "face_uv", None)
+    if not tex or skin_mode != "surface" or "skin" not in parts or (corner is None and uv is None):
+        return {}, {"mode": presets.texture_filter(spec), "maps": {}}
     sel = face.face_part == parts.index("skin")
     tris = face.faces[sel]
-    corner = getattr(face, "face_uv", None)
-    corner = corner[sel] if corner is not None else (uv[tris] if uv is not None else None)
-    if corner is None:  # textures without uv fail in face_materials; nothing to measure here
-        return {}, {"mode": mode, "maps": {}}
+    corner = corner[sel] if corner is not None else uv[tris]
     return texfilter.choose(spec, face.vertices, tris, corner, tex)
 
 
@@ -201,7 +203,8 @@ class FaceRenderer:
         uv, _ = face_textures(face, base_dir)
         corner_uv = getattr(face, "face_uv", None)
         # material dicts first: a missing texture fails before anything is loaded
-        part_bsdfs, self.material_summary = face_materials(face, materials=materials, base_dir=base_dir)
+        part_bsdfs, self.material_summary = face_materials(face, materials=materials, base_dir=base_dir,
+                                                           spec=self.spec)
         skin_mode = self.material_summary["skin"]
         if self._eye_rig is not None:
             self.material_summary["parts"]["eyes"] = (f"eyeballs: principled sclera, textured diffuse iris, "
@@ -209,9 +212,6 @@ class FaceRenderer:
         self.info = backend.init("rgb")
         mi = backend.mitsuba("rgb")
         self._mi = mi
-        filters, self.material_summary["texture_filter"] = skin_texture_filters(face, self.spec, base_dir, skin_mode)
-        if any(f != "bilinear" for f in filters.values()):
-            part_bsdfs, _ = face_materials(face, materials=materials, base_dir=base_dir, filters=filters)
         # split the model into one mesh per part (own BSDF each)
         self._parts = []
         shapes = {}

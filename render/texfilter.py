@@ -8,7 +8,7 @@ preset 320x240, 12 spp, llvm_ad_rgb, interleaved runs): nearest-texel lookups of
 skin maps took 0.91x the path-tracing CPU time of bilinear ones, the frame's mean within
 0.1 %; quality against the bilinear 1024-spp reference in docs/denoising.md.
 
-The scene field ``texture_filter`` chooses (:data:`TEXTURE_FILTERS`):
+The scene field ``texture_filter`` chooses (:data:`scenes.presets.TEXTURE_FILTERS`):
 
 ``auto`` (the presets' default)
     per map, ``nearest`` when the frame minifies it at least :data:`MINIFIED_TEXELS` times in
@@ -26,7 +26,7 @@ import numpy as np
 
 from render.errors import AvstimError
 
-from scenes.presets import MINIFIED_TEXELS, TEXTURE_FILTERS, camera_basis, camera_projector, texture_filter  # noqa: F401
+from scenes.presets import MINIFIED_TEXELS, camera_basis, camera_projector, texture_filter
 
 QUANTILE = 0.1  # of the pixels that see the skin (the summary calls it p10)
 

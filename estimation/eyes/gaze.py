@@ -147,7 +147,7 @@ class TargetFixation:
         # whatever the last frame's time, so every frame rate samples the same eye movements
         # (one stream for all of them made the saccades depend on the grid's length: up to 0.8 deg
         # between 25 and 50 fps renders of one seed, until 2026-12-23)
-        drift, ons, shape, start = (np.random.default_rng([int(self.seed), 2, k]) for k in range(4))
+        drift, ons, rng, start = (np.random.default_rng([int(self.seed), 2, k]) for k in range(4))
         t_end = float(times.max()) + _DT
         grid = np.arange(0.0, t_end + _DT, _DT)
         steps = drift.standard_normal((len(grid), 2)) * np.sqrt(2.0 * self.drift_deg2_per_s * _DT)
@@ -156,7 +156,6 @@ class TargetFixation:
         while t < t_end:
             onsets.append(t)
             t += ons.gamma(4.0, 1.0 / (4.0 * self.saccade_rate_hz))
-        rng = shape
         o = start.normal(0.0, 0.1, 2)
         off = np.zeros((len(grid), 2))
         flag = np.zeros(len(grid), dtype=bool)

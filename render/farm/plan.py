@@ -267,11 +267,10 @@ def build(job: Job, *, face=None) -> Plan:
         raise AvstimError(f"{job.path}: speech_level_dbfs = {job.speech_level_dbfs:g}: the mixes of {len(clipping)} "
                           f"stimuli would clip (the worst: {worst}); set speech_level_dbfs to "
                           f"{math.floor(top * 10) / 10:g} or below, the highest level at which every stimulus fits")
-    from render.frames import face_materials, skin_texture_filters
+    from render.frames import face_materials
 
-    materials = face_materials(face_model, base_dir=Path(face_path).parent)[1]
-    # the skin maps' lookups, as every worker's FaceRenderer chooses them (render.texfilter)
-    materials["texture_filter"] = skin_texture_filters(face_model, spec, Path(face_path).parent)[1]
+    # with the spec: the skin maps' lookups as every worker's FaceRenderer chooses them
+    materials = face_materials(face_model, base_dir=Path(face_path).parent, spec=spec)[1]
     stale = stale_stimuli(job)
     if stale:
         log.warning("%s: %d file(s) in %s belong to no stimulus of this design (a removed condition or stimulus?): "
