@@ -3,7 +3,7 @@ high-spp reference and CPU time per frame, for the old default, the new default 
 option tried, in one run.
 
     .venv/bin/python benchmarks/temporal_noise.py [--frames 24] [--size 320x240] [--ref-spp 1024]
-        [--options old,new,...] [--json OUT] [--crops DIR]
+        [--options old,new,...] [--json OUT] [--crops DIR] [--seeds N] [--pores]
 
 A still face (the default face, neutral, no head motion: a constant track) in the
 ``perception`` preset is rendered for ``--frames`` frames with the stimulus seed rule
@@ -27,7 +27,9 @@ exactly as ``render_stimulus`` does.  Per option it reports
   are interleaved frame by frame (frame i of every option, then frame i + 1), so a change
   of load on a shared machine hits them alike.
 
-``--crops DIR`` also writes 4x close-ups (mouth, eye, cheek) of raw16, the new default and
+``--seeds N`` also renders every option at N sample seeds (a seed per frame, the same for all,
+interleaved) and reports mean and standard error of FLIP over the frame and the close-ups (one
+sample pattern's close-ups carry ~10 % noise).  ``--crops DIR`` also writes 4x close-ups (mouth, eye, cheek) of raw16, the new default and
 the reference as one contact sheet (PNG); ``--pores`` adds the fine-detail check on a face
 with synthetic pore albedo + normal-map texture (:func:`pore_face`), with its own sheet.
 """
@@ -340,6 +342,37 @@ def texture_check(face, w, h, ref_spp, folder: Path, white, crops_dir=None):
     return out
 
 
+def seed_check(face, w, h, opts, ref, white, n_seeds: int, first: int = 1000) -> dict:
+    """Each option's error over ``n_seeds`` sample seeds (``first`` .. ``first + n - 1``, a seed per
+    frame: the option's sample_seed is overridden to 'frame'), the same seeds for every option and
+    interleaved seed by seed: per option the mean and standard error of FLIP over the frame and the
+    close-ups, and the median process CPU time of ``render_current``.  A close-up of one sample
+    pattern carries ~10 % sampling noise (docs/denoising.md); this is the comparison to decide on."""
+    from render.regression import metrics
+
+    rs = {}
+    for o in opts:
+        spp, denoise, overrides, kw = OPTIONS[o]
+        rs[o] = still_renderer(face, w, h, spp, denoise, {**overrides, "sample_seed": "frame"}, kw)[0]
+        rs[o].render_current(seed=frame_seed("warm", 0))  # kernels compile
+    got = {o: {"flip": [], "crops": [], "cpu": []} for o in opts}
+    for s in range(first, first + n_seeds):
+        for o in opts:
+            c0 = time.process_time()
+            img = rs[o].render_current(seed=s)
+            got[o]["cpu"].append(time.process_time() - c0)
+            got[o]["flip"].append(metrics(img, ref, white)["flip"])
+            got[o]["crops"].append(flip_crops(img, ref, white))
+
+    def stat(xs):
+        xs = np.asarray(xs, float)
+        return [float(xs.mean()), float(xs.std(ddof=1) / np.sqrt(len(xs))) if len(xs) > 1 else 0.0]
+
+    return {o: {"seeds": [first, first + n_seeds - 1], "flip": stat(g["flip"]),
+                "flip_crops": {k: stat([c[k] for c in g["crops"]]) for k in g["crops"][0]},
+                "cpu_s_median": float(np.median(g["cpu"]))} for o, g in got.items()}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=24)
@@ -351,6 +384,8 @@ def main(argv=None) -> int:
     ap.add_argument("--crops", help="write close-up contact sheets (PNG) here")
     ap.add_argument("--pores", action="store_true",
                     help="also the fine-detail check: a face with synthetic pore albedo + normal map")
+    ap.add_argument("--seeds", type=int, default=0,
+                    help="also each option's error over this many sample seeds (mean and standard error)")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
     w, h = (int(v) for v in a.size.split("x"))
@@ -397,6 +432,13 @@ def main(argv=None) -> int:
         p = Path(a.crops) / f"denoise_closeups_{'_'.join(sheet)}.png"
         contact_sheet(p, sheet, white)
         print(f"contact sheet (rows mouth, brow, eye, cheek; columns {', '.join(sheet)}): {p}")
+    seeds = None
+    if a.seeds > 0:
+        seeds = seed_check(face, w, h, opts, ref, white, a.seeds)
+        print(f"over {a.seeds} sample seeds (a seed per frame, the same for every option): mean +- standard error")
+        for o, r in seeds.items():
+            print(f"  {o:<16} FLIP {r['flip'][0]:.4f}  CPU {r['cpu_s_median']:.3f} s/frame  close-ups " + " ".join(
+                f"{k} {m:.4f}+-{e:.4f}" for k, (m, e) in r["flip_crops"].items()), flush=True)
     pores = None
     if a.pores:
         import tempfile
@@ -410,7 +452,7 @@ def main(argv=None) -> int:
     if a.json:
         Path(a.json).write_text(json.dumps({"variant": info.variant, "threads": info.threads, "size": [w, h],
                                             "frames": a.frames, "ref_spp": a.ref_spp, "options": res,
-                                            "pores": pores}, indent=1))
+                                            "seeds": seeds, "pores": pores}, indent=1))
     return 0
 
 
