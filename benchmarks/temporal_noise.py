@@ -29,7 +29,8 @@ exactly as ``render_stimulus`` does.  Per option it reports
 
 ``--seeds N`` also renders every option at N sample seeds (a seed per frame, the same for all,
 interleaved) and reports mean and standard error of FLIP over the frame and the close-ups (one
-sample pattern's close-ups carry ~10 % noise).  ``--crops DIR`` also writes 4x close-ups (mouth, eye, cheek) of raw16, the new default and
+sample pattern's close-ups carry ~10 % noise).
+``--crops DIR`` also writes 4x close-ups (mouth, eye, cheek) of raw16, the new default and
 the reference as one contact sheet (PNG); ``--pores`` adds the fine-detail check on a face
 with synthetic pore albedo + normal-map texture (:func:`pore_face`), with its own sheet.
 """
